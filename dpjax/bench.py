@@ -1,0 +1,207 @@
+"""Benchmarks of the production code paths; each prints a Markdown table.
+
+    python -m dpjax.bench --what=train,ddim            # reference U-Net: train step, DDIM-10 chunk
+    python -m dpjax.bench --what=env --env=pusht --batches=1024,8192
+    python -m dpjax.bench --what=eval --env=pusht --episodes=500
+
+`train` times the exact jitted step of `dpjax.train` (window gather + loss + AdamW + EMA) on the
+reference Push-T state configuration (2-D actions, 40-D condition, down dims 256/512/1024) with a
+synthetic on-device dataset; `ddim` times `DiffusionPolicy.predict_chunk` (one lax.scan of 10
+denoiser calls); `env` times jit(vmap(step)) scanned over control steps; `eval` times the full
+batched evaluation (physics + policy + metrics). Times are medians over --iters after warm-up;
+compile times are reported separately. Record results in BENCHMARKS.md with the card.
+"""
+from __future__ import annotations
+
+import json
+import statistics
+import time
+
+from absl import app, flags
+
+_WHAT = flags.DEFINE_list("what", ["train", "ddim"], "train, ddim, env, eval")
+_BATCH = flags.DEFINE_integer("batch", 256, "training batch")
+_DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes to time (float32, bfloat16)")
+_ITERS = flags.DEFINE_integer("iters", 10, "timed repetitions")
+_DDIM_BATCHES = flags.DEFINE_list("ddim_batches", ["1"], "batch sizes for the DDIM chunk")
+_ENV = flags.DEFINE_string("env", "pusht", "env for env/eval benchmarks")
+_ENV_BATCHES = flags.DEFINE_list("batches", ["1024", "8192"], "env batch sizes")
+_ENV_STEPS = flags.DEFINE_integer("env_steps", 100, "control steps per env-benchmark call")
+_EPISODES = flags.DEFINE_integer("episodes", 500, "episodes for the eval benchmark")
+_DOWN = flags.DEFINE_list("down_dims", ["256", "512", "1024"], "U-Net down dims")
+_JSON = flags.DEFINE_string("json", "", "also write the rows as JSON here")
+
+
+def _median_time(fn, iters):
+  times = []
+  for _ in range(iters):
+    t0 = time.perf_counter()
+    fn()
+    times.append(time.perf_counter() - t0)
+  return statistics.median(times), times
+
+
+def reference_config(dtype="float32", down_dims=(256, 512, 1024), batch=256):
+  from dpjax.config import TrainConfig
+  return TrainConfig(obs_keys=("keypoints",), n_obs=2, n_action=8, horizon=16,
+                     down_dims=tuple(down_dims), dtype=dtype, batch_size=batch, num_steps=10_000)
+
+
+def _policy(cfg, obs_dim=20, action_dim=2):
+  import numpy as np
+  from dpjax import policy as policy_lib
+  from dpjax.data.normalize import Normalizer
+  rng = np.random.default_rng(0)
+  norm = Normalizer.fit({"obs": rng.uniform(0, 512, (100, obs_dim)),
+                         "action": rng.uniform(0, 512, (100, action_dim))},
+                        {"obs": "limits", "action": "limits"})
+  return policy_lib.make_policy(cfg, norm, obs_dim, action_dim)
+
+
+def bench_train(dtype, iters, batch, down_dims):
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from dpjax import optim, state as state_lib, step as step_lib
+  cfg = reference_config(dtype, down_dims, batch)
+  policy = _policy(cfg)
+  opt_cfg, ema_cfg = state_lib.optim_configs(cfg)
+  tx = optim.make_optimizer(opt_cfg)
+  step = jax.jit(step_lib.make_train_step(policy, tx, ema_cfg, optim.lr_schedule(opt_cfg),
+                                          batch, cfg.n_obs, cfg.horizon), donate_argnums=0)
+  rng = np.random.default_rng(0)
+  n = 25_000  # about the size of the reference Push-T dataset (206 episodes)
+  data = {"obs": jnp.asarray(rng.uniform(-1, 1, (n, 20)), jnp.float32),
+          "action": jnp.asarray(rng.uniform(-1, 1, (n, 2)), jnp.float32)}
+  ends = np.arange(125, n + 1, 125)
+  from dpjax import data as data_lib
+  windows, _ = data_lib.make_windows(ends, 16, 1, 7)
+  windows = jnp.asarray(windows)
+  state = jax.jit(lambda: state_lib.init_state(policy, cfg, jax.random.PRNGKey(0), 20))()
+  n_params = sum(x.size for x in jax.tree.leaves(state.params))
+  t0 = time.perf_counter()
+  compiled = step.lower(state, data, windows).compile()
+  compile_s = time.perf_counter() - t0
+  holder = [state]
+
+  def once():
+    holder[0], m = compiled(holder[0], data, windows)
+    jax.block_until_ready(m["loss"])
+
+  once()
+  once()
+  med, _ = _median_time(once, iters)
+  return dict(bench="train_step", dtype=dtype, batch=batch, n_params=int(n_params),
+              ms_per_step=med * 1e3, samples_per_s=batch / med, compile_s=compile_s,
+              device=jax.devices()[0].device_kind)
+
+
+def bench_ddim(dtype, iters, batch, down_dims):
+  import jax
+  import jax.numpy as jnp
+  cfg = reference_config(dtype, down_dims)
+  policy = _policy(cfg)
+  params = jax.jit(lambda: policy.init_params(jax.random.PRNGKey(0), 20))()
+  cond = jax.random.normal(jax.random.PRNGKey(1), (batch, 40))
+  fn = jax.jit(policy.predict_chunk)
+  t0 = time.perf_counter()
+  compiled = fn.lower(params, cond, jax.random.PRNGKey(2)).compile()
+  compile_s = time.perf_counter() - t0
+  keys = [jax.random.PRNGKey(i) for i in range(iters + 2)]
+  counter = [0]
+
+  def once():
+    counter[0] += 1
+    jax.block_until_ready(compiled(params, cond, keys[counter[0] % len(keys)]))
+
+  once()
+  med, _ = _median_time(once, iters)
+  return dict(bench=f"ddim{policy.num_inference_steps}_chunk", dtype=dtype, batch=batch,
+              ms_per_chunk=med * 1e3, compile_s=compile_s, device=jax.devices()[0].device_kind)
+
+
+def bench_env(env_name, batch, n_steps, iters):
+  import jax
+  import jax.numpy as jnp
+  import envs
+  env = envs.make(env_name)
+
+  def run(key):
+    state = jax.vmap(env.reset)(jax.random.split(key, batch))
+    lo, hi = jnp.asarray(env.action_low), jnp.asarray(env.action_high)
+
+    def body(s, k):
+      a = jax.random.uniform(k, (batch, env.action_size), minval=lo, maxval=hi)
+      return jax.vmap(env.step)(s, a), None
+
+    state, _ = jax.lax.scan(body, state, jax.random.split(jax.random.fold_in(key, 1), n_steps))
+    return state.reward
+
+  fn = jax.jit(run)
+  t0 = time.perf_counter()
+  compiled = fn.lower(jax.random.PRNGKey(0)).compile()
+  compile_s = time.perf_counter() - t0
+  jax.block_until_ready(compiled(jax.random.PRNGKey(0)))
+  med, _ = _median_time(lambda: jax.block_until_ready(compiled(jax.random.PRNGKey(1))), iters)
+  return dict(bench=f"{env_name}_physics", batch=batch, env_steps_per_s=batch * n_steps / med,
+              compile_s=compile_s, device=jax.devices()[0].device_kind)
+
+
+def bench_eval(env_name, episodes, dtype, iters, down_dims):
+  import jax
+  from dpjax import eval as eval_lib
+  import envs
+  env = envs.make(env_name)
+  cfg = reference_config(dtype, down_dims)
+  obs_dim = sum(env.observation_shapes[k][-1] for k in cfg.obs_keys)
+  policy = _policy(cfg, obs_dim, env.action_size)
+  params = jax.jit(lambda: policy.init_params(jax.random.PRNGKey(0), obs_dim))()
+  ev = eval_lib.Evaluator(env, policy, episodes, seed=0)
+  ev.compile(params)
+  ev.run(params)
+  med, _ = _median_time(lambda: ev.run(params), iters)
+  return dict(bench=f"{env_name}_eval_ddim{policy.num_inference_steps}", dtype=dtype,
+              episodes=episodes, steps=ev.n_steps, seconds=med, compile_s=ev.compile_s,
+              device=jax.devices()[0].device_kind)
+
+
+def table(rows):
+  keys = []
+  for r in rows:
+    keys += [k for k in r if k not in keys]
+  lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
+  for r in rows:
+    lines.append("| " + " | ".join(
+        (f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, ""))) for k in keys) + " |")
+  return "\n".join(lines)
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  down = tuple(int(x) for x in _DOWN.value)
+  rows = []
+  for what in _WHAT.value:
+    if what == "train":
+      rows += [bench_train(d, _ITERS.value, _BATCH.value, down) for d in _DTYPES.value]
+    elif what == "ddim":
+      rows += [bench_ddim(d, _ITERS.value, int(b), down) for d in _DTYPES.value
+               for b in _DDIM_BATCHES.value]
+    elif what == "env":
+      rows += [bench_env(_ENV.value, int(b), _ENV_STEPS.value, _ITERS.value)
+               for b in _ENV_BATCHES.value]
+    elif what == "eval":
+      rows += [bench_eval(_ENV.value, _EPISODES.value, d, _ITERS.value, down)
+               for d in _DTYPES.value]
+    else:
+      raise app.UsageError(f"unknown benchmark {what!r}; use train, ddim, env, eval")
+    print(table(rows[-1:]), flush=True)
+  print()
+  print(table(rows))
+  if _JSON.value:
+    with open(_JSON.value, "w") as f:
+      json.dump(rows, f, indent=1)
+
+
+if __name__ == "__main__":
+  app.run(main)

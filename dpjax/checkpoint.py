@@ -1,0 +1,152 @@
+"""Checkpoints: train state + the full config + normaliser statistics, through Orbax.
+
+A workdir holds two managers: `checkpoints/` keeps the last N steps (resume), `best/` keeps the
+single best step by the validation/evaluation metric (deployment). Each checkpoint holds
+  state  the TrainState pytree (params, EMA params, optimiser state, step, rng)
+  meta   JSON: {'config': ..., 'normalizer': ..., 'obs_dim', 'action_dim', 'metrics', ...}
+so `dpjax.policy_io.load(dir)` needs nothing else.
+"""
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import jax
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(ValueError):
+  """A checkpoint is missing, corrupt, or does not match the configuration."""
+
+
+def _manager(directory: str, max_to_keep: int, best: bool, create: bool = True):
+  options = ocp.CheckpointManagerOptions(
+      max_to_keep=max_to_keep,
+      best_fn=(lambda m: float(m["best_metric"])) if best else None,
+      best_mode="max",
+      keep_checkpoints_without_metrics=not best,
+      create=create,
+      enable_async_checkpointing=False,  # a save returns only once it is on disk
+  )
+  # Explicit handlers let item_metadata() describe a checkpoint before anything is restored.
+  handlers = {"state": ocp.StandardCheckpointHandler(), "meta": ocp.JsonCheckpointHandler()}
+  return ocp.CheckpointManager(os.path.abspath(directory), options=options,
+                               item_handlers=handlers)
+
+
+class Checkpointer:
+  """Last-N and best-by-metric checkpoints of one run directory."""
+
+  def __init__(self, workdir: str, keep: int = 3):
+    self.workdir = os.path.abspath(workdir)
+    self.last = _manager(os.path.join(self.workdir, "checkpoints"), keep, best=False)
+    self.best = _manager(os.path.join(self.workdir, "best"), 1, best=True)
+
+  def latest_step(self) -> int | None:
+    return self.last.latest_step()
+
+  def save(self, step: int, state, meta: dict[str, Any], best_metric: float | None = None):
+    args = ocp.args.Composite(state=ocp.args.StandardSave(state), meta=ocp.args.JsonSave(meta))
+    self.last.save(step, args=args, force=True)
+    if best_metric is not None and np.isfinite(best_metric):
+      self.best.save(step, args=args, metrics={"best_metric": float(best_metric)}, force=True)
+    self.last.wait_until_finished()
+    self.best.wait_until_finished()
+
+  def close(self):
+    self.last.close()
+    self.best.close()
+
+
+def read_meta(directory: str, step: int | None = None) -> tuple[int, dict[str, Any]]:
+  """The JSON metadata of a checkpoint directory (a workdir, its checkpoints/ or best/)."""
+  directory = resolve_dir(directory)
+  mngr = _manager(directory, 1, best=False, create=False)
+  step = mngr.latest_step() if step is None else step
+  if step is None:
+    raise CheckpointError(f"no checkpoint found in {directory}")
+  try:
+    meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+  except Exception as e:  # orbax raises many types for unreadable files
+    raise CheckpointError(f"checkpoint {directory} step {step}: cannot read metadata ({e})") from e
+  return step, meta
+
+
+def restore_state(directory: str, abstract_state, step: int | None = None):
+  """Restore a TrainState onto the shardings of `abstract_state` (from jax.eval_shape).
+
+  Shapes are compared leaf by leaf first, so a checkpoint from another configuration fails with
+  the names of the mismatching parameters instead of an opaque error.
+  """
+  directory = resolve_dir(directory)
+  mngr = _manager(directory, 1, best=False, create=False)
+  step = mngr.latest_step() if step is None else step
+  if step is None:
+    raise CheckpointError(f"no checkpoint found in {directory}")
+  try:
+    stored = mngr.item_metadata(step)["state"]
+  except Exception as e:
+    raise CheckpointError(f"checkpoint {directory} step {step}: cannot read ({e})") from e
+  _check_shapes(stored, abstract_state, f"{directory} step {step}")
+  try:
+    restored = mngr.restore(step, args=ocp.args.Composite(
+        state=ocp.args.StandardRestore(abstract_state)))["state"]
+  except Exception as e:
+    raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore ({e})") from e
+  return step, restored
+
+
+def _check_shapes(stored, abstract, where: str):
+  want = _path_shapes(_as_plain(abstract))
+  have = _path_shapes(stored)
+  missing = sorted(set(want) - set(have))
+  extra = sorted(set(have) - set(want))
+  bad = sorted(k for k in set(want) & set(have) if want[k] != have[k])
+  if missing or extra or bad:
+    lines = [f"checkpoint {where} does not match the configuration:"]
+    lines += [f"  {k}: checkpoint {have[k]} vs config {want[k]}" for k in bad[:8]]
+    if len(bad) > 8:
+      lines.append(f"  ... and {len(bad) - 8} more mismatching shapes")
+    if missing:
+      lines.append(f"  missing in checkpoint: {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    if extra:
+      lines.append(f"  not in the config: {extra[:5]}{' ...' if len(extra) > 5 else ''}")
+    raise CheckpointError("\n".join(lines))
+
+
+def _path_shapes(tree) -> dict[str, tuple | None]:
+  """'params/down_0/kernel' -> shape, with dict keys, indices and attributes spelled alike."""
+  out = {}
+  for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]:
+    name = "/".join(str(getattr(k, "key", getattr(k, "idx", getattr(k, "name", k)))) for k in path)
+    shape = getattr(leaf, "shape", None)
+    out[name] = None if shape is None else tuple(shape)
+  return out
+
+
+def _as_plain(tree):
+  """Live state -> nested dicts the way Orbax stores it (dataclasses and NamedTuples by field)."""
+  if hasattr(tree, "__dataclass_fields__"):
+    return {k: _as_plain(getattr(tree, k)) for k in tree.__dataclass_fields__}
+  if isinstance(tree, tuple) and hasattr(tree, "_fields"):
+    return {k: _as_plain(getattr(tree, k)) for k in tree._fields}
+  if isinstance(tree, dict):
+    return {k: _as_plain(v) for k, v in tree.items()}
+  if isinstance(tree, (list, tuple)):
+    return {str(i): _as_plain(v) for i, v in enumerate(tree)}
+  return tree
+
+
+def resolve_dir(directory: str) -> str:
+  """Accept a run workdir (uses best/ if present, else checkpoints/) or a manager directory."""
+  directory = os.path.abspath(directory)
+  if not os.path.isdir(directory):
+    raise CheckpointError(f"checkpoint directory {directory} does not exist")
+  for sub in ("best", "checkpoints"):
+    cand = os.path.join(directory, sub)
+    if os.path.isdir(cand) and any(n.isdigit() for n in os.listdir(cand)):
+      return cand
+  if any(n.isdigit() for n in os.listdir(directory)):
+    return directory
+  raise CheckpointError(f"no checkpoint found in {directory}")

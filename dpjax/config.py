@@ -1,0 +1,176 @@
+"""The training configuration: one flat dataclass, one absl flag per field.
+
+Flat on purpose: a flagfile, an ablation grid axis and a checkpoint's stored config all name the
+same keys (`--horizon=16`, `horizon=8,16`, `config['horizon']`).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from typing import Any
+
+from absl import flags
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+  # --- run -----------------------------------------------------------------------------------
+  workdir: str = ""                 # run directory: checkpoints, metrics.jsonl, config.json
+  dataset: str = ""                 # dataset directory written by dpjax.collect (or converted)
+  seed: int = 0                     # fixes init, data order, noise, evaluation episodes
+  # --- policy --------------------------------------------------------------------------------
+  policy: str = "diffusion"         # "diffusion" | "bc" (MSE regression baseline, same trunk)
+  obs_keys: tuple = ("keypoints",)  # observation entries concatenated as the condition
+  n_obs: int = 2                    # observation steps per prediction (reference To = 2)
+  n_action: int = 8                 # executed actions per prediction (reference Ta = 8)
+  horizon: int = 16                 # predicted actions per chunk (reference 16)
+  obs_norm: str = "limits"          # "limits" (min-max to [-1,1]) | "gaussian"
+  # --- network -------------------------------------------------------------------------------
+  net: str = "unet1d"               # "unet1d" | "transformer"
+  down_dims: tuple = (256, 512, 1024)  # U-Net channels per level (reference)
+  kernel_size: int = 5              # U-Net conv kernel (reference 5)
+  n_groups: int = 8                 # GroupNorm groups (reference 8)
+  step_embed_dim: int = 256         # diffusion step embedding width (reference 256)
+  cond_predict_scale: bool = True   # FiLM scale + bias (True) or bias only
+  n_layer: int = 8                  # transformer layers
+  n_head: int = 4                   # transformer heads
+  n_emb: int = 256                  # transformer width
+  causal_attn: bool = True          # transformer causal self-attention over action tokens
+  p_drop_emb: float = 0.0           # transformer embedding dropout
+  p_drop_attn: float = 0.3          # transformer attention dropout
+  dtype: str = "float32"            # compute dtype: "float32" | "bfloat16" (params stay fp32)
+  # --- diffusion -----------------------------------------------------------------------------
+  beta_schedule: str = "squaredcos_cap_v2"  # "linear" | "scaled_linear" | "squaredcos_cap_v2"
+  num_train_timesteps: int = 100    # DDPM training steps (reference 100)
+  prediction_type: str = "epsilon"  # "epsilon" | "sample" | "v_prediction"
+  clip_sample: bool = True          # clip predicted x0 to [-1, 1] while sampling
+  sampler: str = "ddim"             # inference sampler: "ddim" | "ddpm"
+  num_inference_steps: int = 10     # denoising steps at inference (reference DDIM 10)
+  eta: float = 0.0                  # DDIM eta (0 = deterministic)
+  # --- optimisation --------------------------------------------------------------------------
+  batch_size: int = 256             # global batch (split over devices)
+  num_steps: int = 10_000           # optimisation steps
+  lr: float = 1e-4                  # peak AdamW learning rate
+  b1: float = 0.95                  # AdamW beta1
+  b2: float = 0.999                 # AdamW beta2
+  weight_decay: float = 1e-6        # AdamW decoupled weight decay
+  warmup_steps: int = 500           # linear warm-up steps
+  lr_schedule: str = "cosine"       # "cosine" | "constant" after warm-up
+  grad_clip_norm: float = 1.0       # global gradient-norm clip (0 disables)
+  ema: str = "warmup"               # "warmup" (reference power schedule) | "fixed" | "off"
+  ema_power: float = 0.75           # warm-up EMA power
+  ema_max_decay: float = 0.9999     # warm-up EMA cap
+  ema_decay: float = 0.995          # fixed EMA decay
+  # --- data ----------------------------------------------------------------------------------
+  val_ratio: float = 0.02           # fraction of episodes held out for validation
+  max_train_episodes: int = 0       # use at most this many training episodes (0 = all)
+  # --- logging, checkpoints, validation, evaluation ------------------------------------------
+  log_every: int = 100              # console + metrics.jsonl every N steps
+  ckpt_every: int = 1000            # checkpoint every N steps (and at the end)
+  keep_ckpts: int = 3               # last N checkpoints kept for resuming
+  val_every: int = 1000             # validation (denoising loss, sampled-chunk MSE) every N steps
+  val_batches: int = 4              # validation batches per validation
+  eval_env: str = ""                # env for periodic batched evaluation ("" = none)
+  eval_every: int = 0               # evaluate in the env every N steps (0 = only at the end)
+  eval_episodes: int = 50           # episodes per evaluation
+  eval_steps: int = 0               # control steps per evaluation episode (0 = env default)
+  # --- devices -------------------------------------------------------------------------------
+  num_devices: int = 0              # devices to train on (0 = all local/global devices)
+  coordinator_address: str = ""     # multi-host: jax.distributed coordinator host:port
+  num_processes: int = 1            # multi-host: number of processes
+  process_id: int = 0               # multi-host: this process's index
+
+  def to_dict(self) -> dict[str, Any]:
+    return {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(self).items()}
+
+  @classmethod
+  def from_dict(cls, d: dict[str, Any]) -> "TrainConfig":
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(d) - set(names))
+    if unknown:
+      raise ValueError(f"unknown config keys {unknown}")
+    kw = {}
+    for k, v in d.items():
+      default = names[k].default
+      kw[k] = tuple(type(default[0])(x) for x in v) if isinstance(default, tuple) else v
+    return cls(**kw)
+
+  def replace(self, **kw) -> "TrainConfig":
+    return dataclasses.replace(self, **kw)
+
+
+# Flags that a run may change without invalidating a checkpoint (they do not shape the state).
+RUNTIME_KEYS = frozenset({
+    "workdir", "dataset", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "val_every",
+    "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
+    "num_inference_steps", "eta", "num_devices", "coordinator_address", "num_processes", "process_id",
+})
+
+CHOICES = {
+    "policy": ("diffusion", "bc"), "net": ("unet1d", "transformer"),
+    "obs_norm": ("limits", "gaussian"), "dtype": ("float32", "bfloat16"),
+    "beta_schedule": ("linear", "scaled_linear", "squaredcos_cap_v2"),
+    "prediction_type": ("epsilon", "sample", "v_prediction"), "sampler": ("ddim", "ddpm"),
+    "lr_schedule": ("cosine", "constant"), "ema": ("warmup", "fixed", "off"),
+}
+
+
+def _field_help() -> dict[str, str]:
+  """Each field's trailing comment in this file is its flag's help text (one source of truth)."""
+  import inspect
+  import re
+  src = inspect.getsource(TrainConfig)
+  out = {}
+  for line in src.splitlines():
+    m = re.match(r"\s+(\w+): [^=]+=.*?#\s*(.*)$", line)
+    if m:
+      out[m.group(1)] = m.group(2)
+  return out
+
+
+def define_flags(flag_values=flags.FLAGS):
+  """One absl flag per TrainConfig field, with its default and documented meaning."""
+  helps = _field_help()
+  for f in dataclasses.fields(TrainConfig):
+    name, default, text = f.name, f.default, helps.get(f.name, f.name)
+    if name in CHOICES:
+      flags.DEFINE_enum(name, default, CHOICES[name], text, flag_values=flag_values)
+    elif isinstance(default, bool):
+      flags.DEFINE_bool(name, default, text, flag_values=flag_values)
+    elif isinstance(default, int):
+      flags.DEFINE_integer(name, default, text, flag_values=flag_values)
+    elif isinstance(default, float):
+      flags.DEFINE_float(name, default, text, flag_values=flag_values)
+    elif isinstance(default, tuple):
+      flags.DEFINE_list(name, [str(x) for x in default], text, flag_values=flag_values)
+    else:
+      flags.DEFINE_string(name, default, text, flag_values=flag_values)
+
+
+def config_from_flags(flag_values=flags.FLAGS) -> TrainConfig:
+  kw = {}
+  for f in dataclasses.fields(TrainConfig):
+    v = flag_values[f.name].value
+    if isinstance(f.default, tuple):
+      cast = type(f.default[0])
+      try:
+        v = tuple(cast(x) for x in v)
+      except ValueError as e:
+        raise ValueError(f"--{f.name}: cannot parse {v} as a list of {cast.__name__}") from e
+    kw[f.name] = v
+  return TrainConfig(**kw)
+
+
+def check_compatible(stored: dict[str, Any], cfg: TrainConfig, where: str):
+  """A resumed/loaded checkpoint must have been written by the same model configuration."""
+  now = cfg.to_dict()
+  diffs = [f"{k}: checkpoint {stored[k]!r} vs now {now[k]!r}" for k in sorted(now)
+           if k not in RUNTIME_KEYS and k in stored and stored[k] != now[k]]
+  if diffs:
+    raise ValueError(f"checkpoint {where} was written with another configuration:\n  "
+                     + "\n  ".join(diffs)
+                     + "\nuse another --workdir, or the checkpoint's own settings")
+
+
+def dumps(cfg: TrainConfig) -> str:
+  return json.dumps(cfg.to_dict(), indent=1, sort_keys=True)

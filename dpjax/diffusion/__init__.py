@@ -1,0 +1,41 @@
+"""Diffusion process: noise schedules, forward noising and samplers."""
+
+from dpjax.diffusion.samplers import (
+    METHODS,
+    ddim_step,
+    ddpm_step,
+    inference_timesteps,
+    sample,
+    timestep_pairs,
+)
+from dpjax.diffusion.schedules import (
+    PREDICTION_TYPES,
+    SCHEDULE_NAMES,
+    NoiseSchedule,
+    add_noise,
+    alpha_cumprod_at,
+    log_alpha_cumprod_at,
+    make_betas,
+    make_schedule,
+    predict_x0_and_eps,
+    training_target,
+)
+
+__all__ = [
+    "METHODS",
+    "PREDICTION_TYPES",
+    "SCHEDULE_NAMES",
+    "NoiseSchedule",
+    "add_noise",
+    "alpha_cumprod_at",
+    "log_alpha_cumprod_at",
+    "ddim_step",
+    "ddpm_step",
+    "inference_timesteps",
+    "make_betas",
+    "make_schedule",
+    "predict_x0_and_eps",
+    "sample",
+    "timestep_pairs",
+    "training_target",
+]

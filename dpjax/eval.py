@@ -1,0 +1,160 @@
+"""Batched evaluation of a trained policy: every episode in one compiled program.
+
+    python -m dpjax.eval --checkpoint=runs/pusht --env=pusht --episodes=500
+
+Physics, observation history, policy (DDIM or DDPM, receding horizon) and metrics run inside one
+`lax.scan` (dpjax.rollout); the host sees only the final per-episode metrics. Writes
+`eval.json` (summary + per-episode results + timings) and `rollouts.png` (an image strip of a few
+episodes) to --out (default: CHECKPOINT/eval).
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+from absl import app, flags
+
+_CKPT = flags.DEFINE_string("checkpoint", None, "run workdir (best/ used if present) or checkpoint dir")
+_ENV = flags.DEFINE_string("env", "", "env to evaluate in (default: the training dataset's env)")
+_EPISODES = flags.DEFINE_integer("episodes", 500, "episodes, all run in one batch")
+_STEPS = flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)")
+_SEED = flags.DEFINE_integer("seed", 100_000, "seed of the evaluation reset states and noise")
+_SAMPLER = flags.DEFINE_enum("sampler", "", ["", "ddim", "ddpm"], "sampler (default: checkpoint's)")
+_STEPS_INF = flags.DEFINE_integer("num_inference_steps", 0, "denoising steps (0 = checkpoint's)")
+_N_ACTION = flags.DEFINE_integer("n_action", 0, "executed actions per replan (0 = checkpoint's)")
+_NO_EMA = flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
+_OUT = flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/eval)")
+_STRIP = flags.DEFINE_integer("strip_episodes", 4, "episodes shown in rollouts.png (0 = none)")
+
+
+class Evaluator:
+  """A compiled batched evaluation of one policy in one env; `run(params)` -> summary dict."""
+
+  def __init__(self, env, policy, n_episodes: int, n_steps: int | None = None, seed: int = 0):
+    import jax
+    import envs
+    from dpjax import rollout as rollout_lib
+    self.env = envs.make(env) if isinstance(env, str) else env
+    self.policy = policy
+    self.n_episodes = int(n_episodes)
+    self.n_steps = int(n_steps or self.env.episode_length)
+    self.rng = jax.random.PRNGKey(seed)
+    self._fn = jax.jit(lambda params, rng: rollout_lib.rollout(
+        self.env, policy, params, rng, self.n_episodes, self.n_steps))
+    self._compiled = None
+    self.compile_s = None
+
+  def compile(self, params):
+    import time as _t
+    t0 = _t.time()
+    self._compiled = self._fn.lower(params, self.rng).compile()
+    self.compile_s = _t.time() - t0
+    return self._compiled
+
+  def run_full(self, params):
+    """Per-episode results (numpy) plus the wall time of the compiled program."""
+    import jax
+    if self._compiled is None:
+      self.compile(params)
+    t0 = time.time()
+    result = jax.block_until_ready(self._compiled(params, self.rng))
+    elapsed = time.time() - t0
+    return jax.device_get(result), elapsed
+
+  def run(self, params) -> dict:
+    from dpjax import rollout as rollout_lib
+    result, elapsed = self.run_full(params)
+    summary = rollout_lib.summarize(result)
+    summary["seconds"] = elapsed
+    return summary
+
+
+def rollout_strip(env, policy, params, seed: int, n_episodes: int, n_frames: int = 8,
+                  n_steps: int | None = None):
+  """An image [n_episodes rows x n_frames] of evenly spaced frames of a few rollouts."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from dpjax import media, rollout as rollout_lib
+  n_steps = int(n_steps or env.episode_length)
+  res = jax.jit(lambda p, r: rollout_lib.rollout(env, policy, p, r, n_episodes, n_steps,
+                                                 record=True))(params, jax.random.PRNGKey(seed))
+  states = res["trajectory"]["state"]          # [T, N, S]
+  lengths = np.asarray(res["length"])
+  rows = []
+  for ep in range(n_episodes):
+    idx = np.linspace(0, max(int(lengths[ep]) - 1, 0), n_frames).astype(int)
+    vecs = jnp.asarray(np.asarray(states)[idx, ep])
+    imgs = jax.vmap(lambda v: env.render(env.reset_to_state(v)))(vecs)
+    rows.append(np.asarray(imgs))
+  return media.tile(np.stack(rows))
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  if not _CKPT.value:
+    raise app.UsageError("--checkpoint is required")
+  import jax
+  import numpy as np
+  import envs
+  from dpjax import checkpoint, media, policy as policy_lib
+  try:
+    overrides = {}
+    if _SAMPLER.value:
+      overrides["sampler"] = _SAMPLER.value
+    if _STEPS_INF.value:
+      overrides["num_inference_steps"] = _STEPS_INF.value
+    policy, params, meta = policy_lib.load(_CKPT.value, use_ema=not _NO_EMA.value, **overrides)
+    if _N_ACTION.value:
+      policy = policy_lib.with_n_action(policy, _N_ACTION.value)
+    env_name = _ENV.value or meta.get("dataset_meta", {}).get("env") or meta["config"]["eval_env"]
+    if not env_name:
+      raise ValueError("cannot tell which env to use: pass --env")
+    env = envs.make(env_name)
+  except (ValueError, checkpoint.CheckpointError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(1)
+  out = _OUT.value or os.path.join(checkpoint.resolve_dir(_CKPT.value), "..", "eval")
+  out = os.path.abspath(out)
+  os.makedirs(out, exist_ok=True)
+  ev = Evaluator(env, policy, _EPISODES.value, _STEPS.value or None, _SEED.value)
+  result, elapsed = ev.run_full(params)
+  from dpjax import rollout as rollout_lib
+  summary = rollout_lib.summarize(result)
+  summary.update(env=env_name, checkpoint=os.path.abspath(_CKPT.value),
+                 policy=policy.kind, sampler=getattr(policy, "sampler", None),
+                 num_inference_steps=getattr(policy, "num_inference_steps", None),
+                 n_action=policy.chunk.n_action, compile_s=ev.compile_s, run_s=elapsed,
+                 device=str(jax.devices()[0].device_kind), seed=_SEED.value)
+  per_episode = {k: np.asarray(v).tolist() for k, v in result.items()}
+  with open(os.path.join(out, "eval.json"), "w") as f:
+    json.dump({"summary": summary, "episodes": per_episode}, f)
+  if _STRIP.value and hasattr(env, "render"):
+    img = rollout_strip(env, policy, params, _SEED.value, _STRIP.value, n_steps=_STEPS.value or None)
+    media.write_png(os.path.join(out, "rollouts.png"), img)
+  print(format_table([summary]))
+  print(f"wrote {out}/eval.json")
+
+
+def format_table(rows: list[dict]) -> str:
+  """A Markdown table of evaluation summaries (the report every result ends with)."""
+  cols = [("policy", "policy"), ("n_episodes", "episodes"), ("mean_score", "mean max score"),
+          ("success_rate", "success"), ("mean_length", "mean length"),
+          ("smoothness", "smoothness"), ("jerk", "jerk"), ("run_s", "eval s"),
+          ("compile_s", "compile s")]
+  cols = [c for c in cols if any(c[0] in r for r in rows)]
+  lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
+  for r in rows:
+    cells = []
+    for k, _ in cols:
+      v = r.get(k, "")
+      cells.append(f"{v:.3f}" if isinstance(v, float) else str(v))
+    lines.append("| " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,104 @@
+"""The main job, end to end: collect demos -> train (diffusion + BC) -> batched eval -> report.
+
+    python -m dpjax.main --flagfile=experiments/pusht_quickstart.flags
+
+Every stage writes into --root and is skipped when its output already exists, so a killed job
+restarts where it stopped (training itself resumes from its last checkpoint).
+The training flags (`--num_steps`, `--down_dims`, ...) are those of `dpjax.train`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import time
+
+from absl import app, flags
+
+from dpjax import config as config_lib
+from dpjax import train as train_lib  # defines the training flags
+
+_ROOT = flags.DEFINE_string("root", "runs/quickstart", "directory for the dataset, runs and report")
+_ENV = flags.DEFINE_string("env", "pusht", "registered env")
+_DEMOS = flags.DEFINE_integer("demos", 100, "expert episodes to collect")
+_COLLECT_BATCH = flags.DEFINE_integer("collect_batch", 50, "episodes per collection batch")
+_DEMO_DATASET = flags.DEFINE_string("demo_dataset", "",
+                                    "use this dataset instead of collecting (e.g. a shipped one)")
+_POLICIES = flags.DEFINE_list("policies", ["diffusion", "bc"], "policies to train and compare")
+_EVAL_EPISODES = flags.DEFINE_integer("episodes", 100, "evaluation episodes per policy")
+_EVAL_SEED = flags.DEFINE_integer("eval_seed", 100_000, "seed of the evaluation reset states")
+
+FLAGS = flags.FLAGS
+
+
+def run(log=print) -> list[dict]:
+  import jax
+  from dpjax import collect as collect_lib, eval as eval_lib, policy as policy_lib
+  from dpjax import rollout as rollout_lib
+  root = os.path.abspath(_ROOT.value)
+  os.makedirs(root, exist_ok=True)
+  t_start = time.time()
+
+  # ------------------------------------------------------------------ 1. demonstrations
+  dataset = _DEMO_DATASET.value or os.path.join(root, "demos")
+  if not os.path.exists(os.path.join(dataset, "meta.json")):
+    log(f"[1/4] collecting {_DEMOS.value} expert demos in {_ENV.value} -> {dataset}")
+    store = collect_lib.collect(_ENV.value, _DEMOS.value, seed=FLAGS.seed,
+                                batch=min(_COLLECT_BATCH.value, _DEMOS.value), log=log)
+    store.save(dataset)
+  else:
+    log(f"[1/4] using demos in {dataset}")
+
+  # ------------------------------------------------------------------ 2. training
+  base = config_lib.config_from_flags()
+  rows = []
+  for i, kind in enumerate(_POLICIES.value):
+    workdir = os.path.join(root, kind)
+    cfg = base.replace(policy=kind, dataset=dataset, workdir=workdir)
+    log(f"[2/4] training {kind} ({i + 1}/{len(_POLICIES.value)}) -> {workdir}")
+    t0 = time.time()
+    train_lib.train(cfg, log=log)
+    train_s = time.time() - t0
+
+    # ---------------------------------------------------------------- 3. batched evaluation
+    log(f"[3/4] evaluating {kind} on {_EVAL_EPISODES.value} episodes")
+    policy, params, _ = policy_lib.load(workdir)
+    ev = eval_lib.Evaluator(_ENV.value, policy, _EVAL_EPISODES.value, seed=_EVAL_SEED.value)
+    summary = ev.run(params)
+    summary.update(policy=kind, train_s=round(train_s, 1), compile_s=ev.compile_s,
+                   run_s=summary.pop("seconds"))
+    rows.append(summary)
+
+  # untrained reference point: the same diffusion policy at initialisation
+  if "diffusion" in _POLICIES.value:
+    policy, _, meta = policy_lib.load(os.path.join(root, "diffusion"))
+    init = policy.init_params(jax.random.PRNGKey(FLAGS.seed), meta["obs_dim"])
+    ev = eval_lib.Evaluator(_ENV.value, policy, _EVAL_EPISODES.value, seed=_EVAL_SEED.value)
+    summary = ev.run(init)
+    summary.update(policy="untrained", run_s=summary.pop("seconds"), compile_s=ev.compile_s)
+    rows.append(summary)
+
+  # ------------------------------------------------------------------ 4. report
+  table = eval_lib.format_table(rows)
+  with open(os.path.join(root, "report.md"), "w") as f:
+    f.write(f"# {_ENV.value}: {len(rows)} policies, {_EVAL_EPISODES.value} episodes each\n\n")
+    f.write(table + "\n")
+  with open(os.path.join(root, "report.json"), "w") as f:
+    json.dump(rows, f, indent=1)
+  log("[4/4] report (" + os.path.join(root, "report.md") + f"), total {time.time() - t_start:.0f}s")
+  log(table)
+  return rows
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  try:
+    run()
+  except (ValueError, train_lib.TrainingError, RuntimeError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(1)
+
+
+if __name__ == "__main__":
+  app.run(main)

@@ -1,0 +1,41 @@
+"""The jitted training step, shared by `dpjax.train` and `dpjax.bench`.
+
+Batches are gathered from the on-device dataset inside the step, so the accelerator never waits
+for the host; the step is folded into the RNG here, so a resumed run replays exactly.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from dpjax import data as data_lib, optim
+
+
+def make_batch(data, windows, key, batch_size: int, n_obs: int, horizon: int, sharding=None):
+  """Sample `batch_size` windows; obs keeps the first n_obs frames, action the whole horizon."""
+  rows = data_lib.sample_rows(key, windows.shape[0], batch_size)
+  win = data_lib.gather_windows(data, windows, rows, horizon)
+  batch = {"obs": win["obs"][:, :n_obs], "action": win["action"]}
+  if sharding is not None:
+    batch = jax.lax.with_sharding_constraint(batch, sharding)
+  return batch
+
+
+def make_train_step(policy, tx, ema_cfg: optim.EMAConfig, lr_fn, batch_size: int, n_obs: int,
+                    horizon: int, batch_sharding=None):
+  """(state, data, windows) -> (state, metrics): sample, loss, AdamW update, EMA update."""
+
+  def train_step(state, data, windows):
+    key = jax.random.fold_in(state.rng, state.step)
+    key_batch, key_loss = jax.random.split(key)
+    batch = make_batch(data, windows, key_batch, batch_size, n_obs, horizon, batch_sharding)
+    loss, grads = jax.value_and_grad(policy.loss)(state.params, batch, key_loss)
+    updates, opt_state = tx.update(grads, state.opt_state, state.params)
+    params = optax.apply_updates(state.params, updates)
+    ema = optim.ema_update(state.ema_params, params, optim.ema_decay(ema_cfg, state.step))
+    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "lr": lr_fn(state.step)}
+    return state.replace(step=state.step + 1, params=params, ema_params=ema,
+                         opt_state=opt_state), metrics
+
+  return train_step

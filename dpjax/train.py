@@ -1,0 +1,303 @@
+"""Train a diffusion policy (or the BC baseline) on a dataset of demonstrations.
+
+    python -m dpjax.train --flagfile=experiments/pusht_state_cpu.flags --workdir=runs/pusht
+
+A restarted run with the same --workdir resumes from its latest checkpoint and reaches the same
+result as an uninterrupted one: the step is folded into the RNG inside the jitted step, so data
+order, noise and timesteps depend only on (seed, step).
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import sys
+import time
+from typing import Any
+
+from absl import app, flags, logging
+
+from dpjax import config as config_lib
+
+config_lib.define_flags()
+FLAGS = flags.FLAGS
+
+
+class TrainingError(RuntimeError):
+  """A run that cannot go on (diverged loss, unusable data); the message says why."""
+
+
+def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) -> dict[str, Any]:
+  """Run (or resume) one training run; returns the final metrics. See the module docstring.
+
+  `stop_at` ends the run early after that step (as a preemption would, but after a checkpoint):
+  tests use it to check that resuming reproduces an uninterrupted run.
+  """
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from jax.sharding import NamedSharding, PartitionSpec as P
+
+  from dpjax import checkpoint, data as data_lib, optim, policy as policy_lib, state as state_lib
+  from dpjax import step as step_lib
+  from dpjax.data.normalize import Normalizer
+
+  # ============================================================================ setup
+  if not cfg.workdir:
+    raise ValueError("--workdir is required (the run directory for checkpoints and metrics)")
+  if not cfg.dataset:
+    raise ValueError("--dataset is required (a directory written by `python -m dpjax.collect`)")
+  if cfg.coordinator_address and jax.process_count() == 1 and cfg.num_processes > 1:
+    jax.distributed.initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
+  is_main = jax.process_index() == 0
+  os.makedirs(cfg.workdir, exist_ok=True)
+  devices = jax.devices()
+  if cfg.num_devices:
+    if cfg.num_devices > len(devices):
+      raise ValueError(f"--num_devices={cfg.num_devices} but only {len(devices)} devices exist")
+    devices = devices[:cfg.num_devices]
+  mesh = jax.sharding.Mesh(np.asarray(devices), ("data",))
+  replicated = NamedSharding(mesh, P())
+  batch_sharding = NamedSharding(mesh, P("data"))
+  if cfg.batch_size % len(devices):
+    raise ValueError(f"--batch_size={cfg.batch_size} must be divisible by the {len(devices)} devices")
+
+  def put_replicated(tree):
+    return jax.tree.map(lambda x: jax.make_array_from_callback(
+        np.shape(x), replicated, lambda idx, x=np.asarray(x): x[idx]), tree)
+
+  # ============================================================================ data
+  store = data_lib.EpisodeStore.load(cfg.dataset)
+  obs_all = np.concatenate([_key(store, f"obs/{k}").astype(np.float32) for k in cfg.obs_keys], -1)
+  act_all = _key(store, "action").astype(np.float32)
+  train_eps, val_eps = data_lib.split_episodes(store.n_episodes, cfg.val_ratio, cfg.seed,
+                                               cfg.max_train_episodes or None)
+  pad_before, pad_after = cfg.n_obs - 1, cfg.n_action - 1
+  train_windows, n_short = data_lib.make_windows(store.episode_ends, cfg.horizon, pad_before,
+                                                 pad_after, train_eps)
+  if n_short:
+    log(f"note: {n_short} of {len(train_eps)} training episodes are shorter than one window "
+        f"(horizon {cfg.horizon}, padding {pad_before}+{pad_after}) and yield no samples")
+  if len(train_windows) == 0:
+    raise TrainingError(f"no training windows: all {len(train_eps)} training episodes are too "
+                        f"short for horizon {cfg.horizon}")
+  val_windows, _ = (data_lib.make_windows(store.episode_ends, cfg.horizon, pad_before, pad_after,
+                                          val_eps) if len(val_eps) else (np.zeros((0, 3), np.int32), 0))
+
+  ckpt = checkpoint.Checkpointer(cfg.workdir, keep=cfg.keep_ckpts)
+  resume_step = ckpt.latest_step()
+  if resume_step is not None:
+    _, meta = checkpoint.read_meta(os.path.join(cfg.workdir, "checkpoints"), resume_step)
+    config_lib.check_compatible(meta["config"], cfg, cfg.workdir)
+    normalizer = Normalizer.from_dict(meta["normalizer"])  # exactly the statistics it trained with
+  else:
+    train_rows = _frames_of(store.episode_ends, train_eps)
+    normalizer = Normalizer.fit({"obs": obs_all[train_rows], "action": act_all[train_rows]},
+                                {"obs": cfg.obs_norm, "action": "limits"})
+  obs_dim, action_dim = obs_all.shape[-1], act_all.shape[-1]
+  # The whole (normalised) dataset lives on the device; windows are gathered inside the step.
+  data = put_replicated({"obs": np.asarray(normalizer.normalize("obs", obs_all)),
+                         "action": np.asarray(normalizer.normalize("action", act_all))})
+  windows = put_replicated(np.asarray(train_windows, np.int32))
+
+  # ============================================================================ model
+  policy = policy_lib.make_policy(cfg, normalizer, obs_dim, action_dim)
+  opt_cfg, ema_cfg = state_lib.optim_configs(cfg)
+  tx = optim.make_optimizer(opt_cfg)
+  lr_fn = optim.lr_schedule(opt_cfg)
+  init_fn = lambda: state_lib.init_state(policy, cfg, jax.random.PRNGKey(cfg.seed), obs_dim)
+  abstract = jax.eval_shape(init_fn)
+  n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract.params))
+  abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=replicated),
+                          abstract)
+  if resume_step is not None:
+    _, state = checkpoint.restore_state(os.path.join(cfg.workdir, "checkpoints"), abstract,
+                                        resume_step)
+    log(f"resumed from {cfg.workdir} at step {int(state.step)}")
+  else:
+    state = jax.jit(init_fn, out_shardings=replicated)()
+  meta = dict(config=cfg.to_dict(), normalizer=normalizer.to_dict(), obs_dim=int(obs_dim),
+              action_dim=int(action_dim), n_params=n_params, dataset=os.path.abspath(cfg.dataset),
+              dataset_meta={k: v for k, v in store.meta.items() if k != "per_episode"},
+              n_train_episodes=int(len(train_eps)), n_val_episodes=int(len(val_eps)))
+  if is_main:
+    with open(os.path.join(cfg.workdir, "config.json"), "w") as f:
+      json.dump(cfg.to_dict(), f, indent=1, sort_keys=True)
+
+  # ============================================================================ step
+  train_step = step_lib.make_train_step(policy, tx, ema_cfg, lr_fn, cfg.batch_size, cfg.n_obs,
+                                        cfg.horizon, batch_sharding)
+  train_step = jax.jit(train_step, donate_argnums=0, out_shardings=(replicated, replicated))
+  all_finite = jax.jit(lambda tree: jnp.all(jnp.stack(
+      [jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(tree)])))
+
+  # ============================================================================ validation
+  val_data_windows = put_replicated(np.asarray(val_windows, np.int32)) if len(val_windows) else None
+
+  @jax.jit
+  def val_batch_metrics(params, data, windows, key):
+    key_batch, key_loss, key_sample = jax.random.split(key, 3)
+    batch = step_lib.make_batch(data, windows, key_batch, cfg.batch_size, cfg.n_obs,
+                                cfg.horizon, batch_sharding)
+    loss = policy.loss(params, batch, key_loss)
+    pred = policy.predict_chunk(params, policy.condition(batch["obs"]), key_sample)
+    return loss, jnp.mean(jnp.square(pred - batch["action"]))
+
+  def validate(state):
+    if val_data_windows is None:
+      return {}
+    out = [val_batch_metrics(state.ema_params, data, val_data_windows,
+                             jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))
+           for i in range(cfg.val_batches)]
+    loss, mse = np.mean(jax.device_get(out), axis=0)
+    return {"val_loss": float(loss), "val_action_mse": float(mse)}
+
+  evaluator = None
+  if cfg.eval_env:
+    from dpjax import eval as eval_lib
+    evaluator = eval_lib.Evaluator(cfg.eval_env, policy, n_episodes=cfg.eval_episodes,
+                                   n_steps=cfg.eval_steps or None, seed=cfg.seed + 12345)
+
+  def run_eval(state, step):
+    if evaluator is None:
+      return {}
+    summary = evaluator.run(state.ema_params)
+    return {f"eval_{k}": v for k, v in summary.items()}
+
+  # ============================================================================ loop
+  writer = _MetricsWriter(cfg.workdir, enabled=is_main)
+  start = int(state.step)
+  if start >= cfg.num_steps:
+    log(f"run in {cfg.workdir} already finished ({start} >= {cfg.num_steps} steps)")
+  log(f"training {policy.kind}/{cfg.net} ({n_params:,} params) on {len(train_eps)} episodes "
+      f"({len(train_windows)} windows), {len(devices)} device(s) [{devices[0].platform}], "
+      f"batch {cfg.batch_size}, steps {start}->{cfg.num_steps}")
+  pending, last_good, t_log, s_log = [], resume_step, time.time(), start
+  best = None
+  final_metrics: dict[str, Any] = {}
+  for step in range(start, cfg.num_steps):
+    state, m = train_step(state, data, windows)
+    pending.append(m)
+    done = step + 1
+    at_log = done % cfg.log_every == 0 or done == cfg.num_steps
+    preempted = stop_at is not None and done >= stop_at
+    at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted
+    at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
+    at_eval = evaluator is not None and ((cfg.eval_every and done % cfg.eval_every == 0)
+                                         or done == cfg.num_steps)
+    if not (at_log or at_ckpt or at_val or at_eval):
+      continue
+    # Losses are read back only here, so the device never waits on the host between steps.
+    losses = np.asarray(jax.device_get([p["loss"] for p in pending]), np.float64)
+    if not np.all(np.isfinite(losses)):
+      bad = step + 1 - len(losses) + int(np.argmax(~np.isfinite(losses)))
+      where = (f"the last good checkpoint is step {last_good} in {cfg.workdir}/checkpoints"
+               if last_good is not None else "no checkpoint was written")
+      raise TrainingError(f"loss became {losses[~np.isfinite(losses)][0]} at step {bad}; "
+                          f"stopping ({where}). Lower --lr, check the dataset, or use --dtype=float32")
+    last = jax.device_get(pending[-1])
+    record = {"step": done, "loss": float(np.mean(losses)), "grad_norm": float(last["grad_norm"]),
+              "lr": float(last["lr"])}
+    now = time.time()
+    rate = (done - s_log) / max(now - t_log, 1e-9)
+    record["steps_per_s"] = rate
+    pending, t_log, s_log = [], now, done
+    if at_val:
+      record.update(validate(state))
+    if at_eval:
+      record.update(run_eval(state, done))
+    writer.write(record)
+    if at_log or at_val or at_eval:
+      eta = (cfg.num_steps - done) / max(rate, 1e-9)
+      extra = " ".join(f"{k}={v:.4g}" for k, v in record.items()
+                       if k.startswith(("val_", "eval_mean_score", "eval_success")))
+      log(f"step {done}/{cfg.num_steps} loss {record['loss']:.4f} {rate:.2f} steps/s "
+          f"ETA {_fmt_time(eta)} {extra}".rstrip())
+    if at_ckpt:
+      if not bool(all_finite(state.params)):
+        raise TrainingError(f"parameters became non-finite by step {done}; stopping (the last "
+                            f"good checkpoint is step {last_good} in {cfg.workdir}/checkpoints)")
+      metric = record.get("eval_mean_score", -record["val_loss"] if "val_loss" in record else None)
+      ckpt.save(done, state, dict(meta, step=done, metrics=record), best_metric=metric)
+      last_good = done
+      if metric is not None and (best is None or metric > best):
+        best = metric
+    final_metrics = record
+    if preempted:
+      break
+  ckpt.close()
+  writer.close()
+  if not final_metrics:
+    final_metrics = {"step": start}
+  final_metrics["n_params"] = n_params
+  return final_metrics
+
+
+def _key(store, key):
+  if key not in store.data:
+    raise ValueError(f"dataset has no key {key!r}; it has {sorted(store.data)}")
+  return store.data[key]
+
+
+def _frames_of(episode_ends, episodes):
+  import numpy as np
+  starts = np.concatenate([[0], episode_ends[:-1]])
+  return np.concatenate([np.arange(starts[e], episode_ends[e]) for e in episodes])
+
+
+def _fmt_time(seconds: float) -> str:
+  if not math.isfinite(seconds):
+    return "?"
+  seconds = int(seconds)
+  return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else \
+      f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+class _MetricsWriter:
+  """metrics.jsonl always; TensorBoard event files when the tensorboard package is installed."""
+
+  def __init__(self, workdir, enabled=True):
+    self.enabled = enabled
+    self.f = open(os.path.join(workdir, "metrics.jsonl"), "a") if enabled else None
+    self.tb = None
+    if enabled:
+      try:
+        from tensorboard.summary.writer.event_file_writer import EventFileWriter
+        from tensorboard.compat.proto import event_pb2, summary_pb2
+        self.tb = (EventFileWriter(os.path.join(workdir, "tb")), event_pb2, summary_pb2)
+      except Exception:  # tensorboard is optional
+        self.tb = None
+
+  def write(self, record):
+    if not self.enabled:
+      return
+    self.f.write(json.dumps(record) + "\n")
+    self.f.flush()
+    if self.tb:
+      writer, event_pb2, summary_pb2 = self.tb
+      values = [summary_pb2.Summary.Value(tag=k, simple_value=float(v))
+                for k, v in record.items() if k != "step" and isinstance(v, (int, float))]
+      writer.add_event(event_pb2.Event(step=record["step"], wall_time=time.time(),
+                                       summary=summary_pb2.Summary(value=values)))
+
+  def close(self):
+    if self.f:
+      self.f.close()
+    if self.tb:
+      self.tb[0].close()
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  try:
+    cfg = config_lib.config_from_flags()
+    metrics = train(cfg)
+  except (ValueError, TrainingError, FileNotFoundError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(1)
+  print(json.dumps(metrics))
+
+
+if __name__ == "__main__":
+  app.run(main)

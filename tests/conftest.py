@@ -1,0 +1,53 @@
+"""Shared fixtures: tiny synthetic datasets and a tiny model configuration."""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+if ROOT not in sys.path:
+  sys.path.insert(0, ROOT)
+
+
+def tiny_config(**kw):
+  from dpjax.config import TrainConfig
+  base = dict(obs_keys=("state",), n_obs=2, n_action=4, horizon=8, down_dims=(16, 32),
+              kernel_size=3, n_groups=4, step_embed_dim=16, batch_size=32, num_steps=6,
+              warmup_steps=2, log_every=3, ckpt_every=3, val_every=0, val_ratio=0.0,
+              num_train_timesteps=20, num_inference_steps=5)
+  base.update(kw)
+  return TrainConfig(**base)
+
+
+def write_bimodal(path, n_episodes=40, length=12, seed=0):
+  """One observation, two valid action chunks: half the episodes act +a, half -a, every frame."""
+  from dpjax.data import EpisodeStore
+  rng = np.random.default_rng(seed)
+  eps = []
+  for i in range(n_episodes):
+    sign = 1.0 if i % 2 == 0 else -1.0
+    # The observation carries no information about the mode (a constant plus tiny noise).
+    obs = np.tile([0.3, -0.2], (length, 1)) + 1e-3 * rng.standard_normal((length, 2))
+    act = np.tile(sign * np.array([0.8, 0.5]), (length, 1))
+    eps.append({"obs/state": obs.astype(np.float32), "action": act.astype(np.float32)})
+  store = EpisodeStore.from_episodes(eps, {"env": "synthetic_bimodal", "seed": seed})
+  store.save(str(path))
+  return str(path)
+
+
+def write_random(path, n_episodes=8, length=20, obs_dim=3, act_dim=2, seed=0):
+  from dpjax.data import EpisodeStore
+  rng = np.random.default_rng(seed)
+  eps = [{"obs/state": rng.standard_normal((length, obs_dim)).astype(np.float32),
+          "action": rng.standard_normal((length, act_dim)).astype(np.float32)}
+         for _ in range(n_episodes)]
+  EpisodeStore.from_episodes(eps, {"env": "synthetic"}).save(str(path))
+  return str(path)
+
+
+@pytest.fixture
+def random_dataset(tmp_path):
+  return write_random(tmp_path / "data")

@@ -1,0 +1,367 @@
+"""DDPM / DDIM steps and the scanned sampler vs float64 numpy references."""
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpjax.diffusion import (
+    add_noise,
+    ddim_step,
+    ddpm_step,
+    inference_timesteps,
+    make_schedule,
+    sample,
+    timestep_pairs,
+)
+
+PTYPES = ["epsilon", "sample", "v_prediction"]
+
+
+# ---------------------------------------------------------------- numpy references
+def ref_abar(name, T):
+    """float64 abar_t of the named schedule, from the closed forms."""
+    i = np.arange(T, dtype=np.float64)
+    if name == "linear":
+        betas = 1e-4 + (0.02 - 1e-4) * i / max(T - 1, 1)
+    elif name == "squaredcos_cap_v2":
+        f = lambda u: np.cos((u + 0.008) / 1.008 * np.pi / 2) ** 2
+        betas = np.minimum(1 - f((i + 1) / T) / f(i / T), 0.999)
+    else:
+        raise AssertionError(name)
+    return np.exp(np.cumsum(np.log1p(-betas)))
+
+
+def ref_x0_eps(ptype, out, x, a):
+    if ptype == "epsilon":
+        return (x - np.sqrt(1 - a) * out) / np.sqrt(a), out
+    if ptype == "sample":
+        return out, (x - np.sqrt(a) * out) / np.sqrt(1 - a)
+    x0 = np.sqrt(a) * x - np.sqrt(1 - a) * out
+    return x0, np.sqrt(a) * out + np.sqrt(1 - a) * x
+
+
+def ref_ddpm_step(abar, ptype, clip, out, t, prev_t, x, z):
+    """diffusers DDPMScheduler.step, fixed_small, in float64."""
+    a_t = abar[t]
+    a_p = abar[prev_t] if prev_t >= 0 else 1.0
+    x0, _ = ref_x0_eps(ptype, out, x, a_t)
+    if clip is not None:
+        x0 = np.clip(x0, -clip, clip)
+    cur_alpha = a_t / a_p
+    cur_beta = 1 - cur_alpha
+    mean = (np.sqrt(a_p) * cur_beta / (1 - a_t)) * x0 + (
+        np.sqrt(cur_alpha) * (1 - a_p) / (1 - a_t)
+    ) * x
+    if t > 0:
+        var = max((1 - a_p) / (1 - a_t) * cur_beta, 1e-20)
+        mean = mean + np.sqrt(var) * z
+    return mean
+
+
+def ref_ddim_step(abar, ptype, clip, out, t, prev_t, x, eta, z):
+    """Song et al. (2021) eq. 12 in float64, diffusers conventions."""
+    a_t = abar[t]
+    a_p = abar[prev_t] if prev_t >= 0 else 1.0
+    x0, eps = ref_x0_eps(ptype, out, x, a_t)
+    if clip is not None:
+        x0 = np.clip(x0, -clip, clip)
+    sigma = eta * np.sqrt((1 - a_p) / (1 - a_t)) * np.sqrt(1 - a_t / a_p)
+    return np.sqrt(a_p) * x0 + np.sqrt(max(1 - a_p - sigma**2, 0.0)) * eps + sigma * z
+
+
+def _rand(seed, shape=(4, 8, 2), scale=1.0):
+    rng = np.random.default_rng(seed)
+    return [rng.normal(size=shape).astype(np.float32) * scale for _ in range(3)]
+
+
+def _close(got, ref):
+    # rtol 1e-5 plus an absolute floor for cancellations near zero.
+    np.testing.assert_allclose(np.asarray(got, np.float64), ref, rtol=1e-5, atol=2e-6)
+
+
+# ---------------------------------------------------------------- timesteps
+def test_inference_timesteps_leading_spacing():
+    np.testing.assert_array_equal(inference_timesteps(100, 10), np.arange(90, -1, -10))
+    np.testing.assert_array_equal(inference_timesteps(10, 10), np.arange(9, -1, -1))
+    # T // n = 62 (floor), 'leading' starts at 0.
+    ts = inference_timesteps(1000, 16)
+    assert ts[0] == 930 and ts[-1] == 0 and len(ts) == 16
+    assert np.all(np.diff(ts) == -62)
+    assert inference_timesteps(7, 1).tolist() == [0]
+    t, p = timestep_pairs(100, 8)  # step ratio 12
+    np.testing.assert_array_equal(p, t - 12)
+    assert p[-1] == -12 and np.all(p[:-1] >= 0)
+    assert t.dtype == np.int32 and p.dtype == np.int32
+
+
+@pytest.mark.parametrize("n", [0, -1, 101, 2.0, None])
+def test_inference_timesteps_bad_counts(n):
+    with pytest.raises(ValueError):
+        inference_timesteps(100, n)
+
+
+# ---------------------------------------------------------------- single steps
+STEP_CASES = [(99, 98), (50, 49), (1, 0), (0, -1), (90, 80), (10, 0), (0, -10)]
+
+
+@pytest.mark.parametrize("ptype", PTYPES)
+@pytest.mark.parametrize("clip", [True, False])
+def test_ddpm_step_matches_reference(ptype, clip):
+    s = make_schedule("squaredcos_cap_v2", 100, prediction_type=ptype, clip_sample=clip)
+    abar = ref_abar("squaredcos_cap_v2", 100)
+    for i, (t, p) in enumerate(STEP_CASES):
+        out, x, z = _rand(i)
+        ref = ref_ddpm_step(abar, ptype, 1.0 if clip else None, out, t, p, x, z)
+        got = ddpm_step(s, jnp.asarray(out), jnp.int32(t), jnp.int32(p), jnp.asarray(x), jnp.asarray(z))
+        _close(got, ref)
+
+
+def test_ddpm_step_equals_ho_et_al_mean_full_steps():
+    """With n == T, no clipping and eps-prediction, the DDPM mean is
+    1/sqrt(alpha_t) (x_t - beta_t / sqrt(1 - abar_t) eps) (Ho et al. eq. 11)
+    and the std is sqrt(beta_tilde)."""
+    s = make_schedule("linear", 1000, clip_sample=False)
+    beta = np.linspace(1e-4, 0.02, 1000)
+    abar = np.cumprod(1 - beta)
+    for t in [999, 500, 1]:
+        eps, x, z = _rand(t)
+        mean = (x - beta[t] / np.sqrt(1 - abar[t]) * eps) / np.sqrt(1 - beta[t])
+        beta_tilde = (1 - abar[t - 1]) / (1 - abar[t]) * beta[t]
+        got = ddpm_step(s, eps, jnp.int32(t), jnp.int32(t - 1), x, z)
+        np.testing.assert_allclose(np.asarray(got), mean + np.sqrt(beta_tilde) * z, rtol=1e-5, atol=1e-6)
+        got_mean = ddpm_step(s, eps, jnp.int32(t), jnp.int32(t - 1), x, None)
+        np.testing.assert_allclose(np.asarray(got_mean), mean, rtol=1e-5, atol=1e-6)
+    # t = 0: no noise whatever the noise input.
+    eps, x, z = _rand(7)
+    a = ddpm_step(s, eps, jnp.int32(0), jnp.int32(-1), x, z)
+    b = ddpm_step(s, eps, jnp.int32(0), jnp.int32(-1), x, 100 * z)
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_allclose(
+        np.asarray(a), (x - np.sqrt(1 - abar[0]) * eps) / np.sqrt(abar[0]), rtol=1e-5, atol=1e-6
+    )
+
+
+@pytest.mark.parametrize("ptype", PTYPES)
+@pytest.mark.parametrize("eta", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("clip", [True, False])
+def test_ddim_step_matches_reference(ptype, eta, clip):
+    s = make_schedule("squaredcos_cap_v2", 100, prediction_type=ptype, clip_sample=clip)
+    abar = ref_abar("squaredcos_cap_v2", 100)
+    for i, (t, p) in enumerate(STEP_CASES):
+        out, x, z = _rand(100 + i)
+        ref = ref_ddim_step(abar, ptype, 1.0 if clip else None, out, t, p, x, eta, z)
+        got = ddim_step(s, jnp.asarray(out), jnp.int32(t), jnp.int32(p), jnp.asarray(x), eta, jnp.asarray(z))
+        _close(got, ref)
+
+
+def test_ddim_eta0_ignores_noise_and_eta1_matches_ddpm_variance():
+    s = make_schedule("linear", 100, clip_sample=False)
+    out, x, z = _rand(5)
+    a = ddim_step(s, out, jnp.int32(40), jnp.int32(30), x, 0.0, None)
+    b = ddim_step(s, out, jnp.int32(40), jnp.int32(30), x, 0.0, z)
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+    with pytest.raises(ValueError):
+        ddim_step(s, out, jnp.int32(40), jnp.int32(30), x, 0.5, None)
+    # eta = 1: sigma^2 equals DDPM's posterior variance, so the noise parts
+    # agree: (step(z) - step(0)) is identical for both samplers.
+    zero = np.zeros_like(z)
+    d_ddim = ddim_step(s, out, 40, 30, x, 1.0, z) - ddim_step(s, out, 40, 30, x, 1.0, zero)
+    d_ddpm = ddpm_step(s, out, 40, 30, x, z) - ddpm_step(s, out, 40, 30, x, zero)
+    np.testing.assert_allclose(np.asarray(d_ddim), np.asarray(d_ddpm), rtol=1e-4, atol=1e-6)
+    # ...and so are the means (DDIM eta=1 is DDPM's posterior mean).
+    np.testing.assert_allclose(
+        np.asarray(ddim_step(s, out, 40, 30, x, 1.0, zero)),
+        np.asarray(ddpm_step(s, out, 40, 30, x, None)),
+        rtol=1e-4,
+        atol=1e-5,
+    )
+
+
+@pytest.mark.parametrize("step", ["ddpm", "ddim"])
+def test_per_example_timesteps(step):
+    """A [B] timestep vector equals stepping each example with its own t."""
+    s = make_schedule("squaredcos_cap_v2", 100, prediction_type="v_prediction")
+    out, x, z = _rand(9)
+    t = jnp.array([99, 50, 1, 0], jnp.int32)
+    p = jnp.array([98, 40, 0, -1], jnp.int32)
+    if step == "ddpm":
+        f = lambda o, tt, pp, xx, zz: ddpm_step(s, o, tt, pp, xx, zz)
+    else:
+        f = lambda o, tt, pp, xx, zz: ddim_step(s, o, tt, pp, xx, 0.5, zz)
+    batched = f(out, t, p, x, z)
+    for b in range(4):
+        one = f(out[b : b + 1], t[b], p[b], x[b : b + 1], z[b : b + 1])
+        np.testing.assert_allclose(np.asarray(batched[b]), np.asarray(one[0]), rtol=1e-6, atol=1e-7)
+
+
+# ---------------------------------------------------------------- full sampler
+X_STAR = np.array([[0.3, -0.7], [0.9, 0.1], [-0.5, 0.25]], np.float32)  # [H, D]
+
+
+def oracle(schedule, x_star):
+    """Exact denoiser when the data distribution is the single point x*."""
+    abar = schedule.alphas_cumprod
+
+    def fn(x_t, t):
+        assert t.shape == (x_t.shape[0],) and t.dtype == jnp.int32
+        a = abar[t][:, None, None]
+        eps = (x_t - jnp.sqrt(a) * x_star) / jnp.sqrt(1 - a)
+        x0 = jnp.broadcast_to(x_star, x_t.shape)
+        return {
+            "epsilon": eps,
+            "sample": x0,
+            "v_prediction": jnp.sqrt(a) * eps - jnp.sqrt(1 - a) * x0,
+        }[schedule.prediction_type]
+
+    return fn
+
+
+@pytest.mark.parametrize(
+    "ptype,method,n,eta",
+    [(p, "ddim", 10, 0.0) for p in PTYPES]
+    + [(p, "ddpm", 100, 0.0) for p in PTYPES]
+    + [("epsilon", "ddim", 10, 0.5), ("v_prediction", "ddpm", 10, 0.0)],
+)
+def test_oracle_denoiser_recovers_point(ptype, method, n, eta):
+    s = make_schedule("squaredcos_cap_v2", 100, prediction_type=ptype)
+    run = jax.jit(
+        lambda key: sample(oracle(s, X_STAR), s, key, (6, 3, 2), num_inference_steps=n, method=method, eta=eta)
+    )
+    x = run(jax.random.key(0))
+    assert x.shape == (6, 3, 2) and x.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(x), np.broadcast_to(X_STAR, (6, 3, 2)), atol=1e-4)
+
+
+def test_oracle_recovers_point_without_clipping_linear():
+    s = make_schedule("linear", 1000, clip_sample=False)
+    x_star = 3.0 * X_STAR  # outside the clip range: only exact steps recover it
+    x = jax.jit(lambda k: sample(oracle(s, x_star), s, k, (4, 3, 2), num_inference_steps=20))(
+        jax.random.key(1)
+    )
+    np.testing.assert_allclose(np.asarray(x), np.broadcast_to(x_star, x.shape), atol=1e-3)
+
+
+@functools.partial(jax.jit, static_argnames=("method",))
+def _one_step(s, out, t, p, x, z, eta, method):
+    if method == "ddpm":
+        return ddpm_step(s, out, t, p, x, z)
+    return ddim_step(s, out, t, p, x, eta, z)
+
+
+def _python_loop(denoise_fn, s, key, shape, n, method, eta):
+    """Reference chain: a Python loop of (jitted) single steps."""
+    init_key, loop_key = jax.random.split(key)
+    x = jax.random.normal(init_key, shape, jnp.float32)
+    keys = jax.random.split(loop_key, n)
+    ts, ps = timestep_pairs(s.num_train_timesteps, n)
+    for i, (t, p) in enumerate(zip(ts, ps)):
+        out = denoise_fn(x, jnp.full((shape[0],), t, jnp.int32))
+        z = jax.random.normal(keys[i], shape, jnp.float32)
+        x = _one_step(s, out, jnp.int32(t), jnp.int32(p), x, z, eta, method)
+    return x
+
+
+def _toy_denoiser(params, x, t):
+    # Nonlinear in x and t so errors in the timestep wiring show up.
+    return jnp.tanh(x * params["w"] + params["b"] * (t[:, None, None] / 50.0))
+
+
+PARAMS = {"w": jnp.float32(0.7), "b": jnp.float32(-0.3)}
+
+
+@pytest.mark.parametrize("method,n,eta", [("ddpm", 12, 0.0), ("ddim", 7, 0.0), ("ddim", 5, 0.5)])
+def test_scan_equals_python_loop(method, n, eta):
+    s = make_schedule("squaredcos_cap_v2", 60, prediction_type="epsilon")
+    fn = functools.partial(_toy_denoiser, PARAMS)
+    key = jax.random.key(3)
+    got = jax.jit(lambda k: sample(fn, s, k, (3, 4, 2), num_inference_steps=n, method=method, eta=eta))(key)
+    ref = _python_loop(fn, s, key, (3, 4, 2), n, method, eta)
+    np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-6)
+
+
+def test_initial_noise_array_and_determinism():
+    s = make_schedule("squaredcos_cap_v2", 50)
+    fn = functools.partial(_toy_denoiser, PARAMS)
+    x_T = jax.random.normal(jax.random.key(0), (2, 4, 2))
+    ddim = jax.jit(lambda k: sample(fn, s, k, x_T, num_inference_steps=10))
+    # eta = 0 DDIM is a deterministic map of x_T: the key does not matter.
+    np.testing.assert_array_equal(np.asarray(ddim(jax.random.key(1))), np.asarray(ddim(jax.random.key(2))))
+    ddpm_from = jax.jit(lambda x0, k: sample(fn, s, k, x0, num_inference_steps=10, method="ddpm"))
+    ddpm = lambda k: ddpm_from(x_T, k)
+    assert not np.allclose(np.asarray(ddpm(jax.random.key(1))), np.asarray(ddpm(jax.random.key(2))))
+    # Passing the array equals passing the shape that draws it from init_key.
+    key = jax.random.key(4)
+    init_key, _ = jax.random.split(key)
+    x_T2 = jax.random.normal(init_key, (2, 4, 2))
+    from_shape = jax.jit(lambda k: sample(fn, s, k, (2, 4, 2), num_inference_steps=10, method="ddpm"))
+    np.testing.assert_array_equal(np.asarray(ddpm_from(x_T2, key)), np.asarray(from_shape(key)))
+
+
+def test_jit_vmap_and_nested_scan_with_traced_params():
+    s = make_schedule("squaredcos_cap_v2", 40)
+
+    def policy(params, key):
+        return sample(
+            lambda x, t: _toy_denoiser(params, x, t), s, key, (2, 4, 2), num_inference_steps=8, method="ddpm"
+        )
+
+    keys = jax.random.split(jax.random.key(5), 3)
+    jpolicy = jax.jit(policy)
+    single = [np.asarray(jpolicy(PARAMS, k)) for k in keys]
+    batched = jax.jit(jax.vmap(policy, in_axes=(None, 0)))(PARAMS, keys)
+    np.testing.assert_allclose(np.asarray(batched), np.stack(single), rtol=1e-5, atol=1e-6)
+
+    # Inside an outer scan (e.g. an env rollout), params traced as carry.
+    def rollout_step(params, key):
+        return params, policy(params, key)
+
+    _, scanned = jax.jit(lambda p, ks: jax.lax.scan(rollout_step, p, ks))(PARAMS, keys)
+    np.testing.assert_allclose(np.asarray(scanned), np.stack(single), rtol=1e-5, atol=1e-6)
+
+    # Gradients flow through the sampler to the params (needed by some
+    # fine-tuning methods); check against a finite difference.
+    loss = jax.jit(lambda w: jnp.sum(policy({"w": w, "b": PARAMS["b"]}, keys[0]) ** 2))
+    g = jax.grad(loss)(jnp.float32(0.7))
+    fd = (loss(jnp.float32(0.7 + 1e-2)) - loss(jnp.float32(0.7 - 1e-2))) / 2e-2
+    np.testing.assert_allclose(float(g), float(fd), rtol=2e-2, atol=1e-3)
+
+
+def test_gaussian_data_statistics_ddpm():
+    """With the exact denoiser for 1-D Gaussian data N(mu, s^2), full-step DDPM
+    reproduces the data mean and std (the discretisation error of T=1000
+    ancestral sampling is far below the Monte-Carlo tolerance)."""
+    mu, sd = 0.4, 0.3
+    s = make_schedule("linear", 1000, clip_sample=False)
+
+    def eps_oracle(x_t, t):
+        a = s.alphas_cumprod[t][:, None]
+        # E[eps | x_t] for x0 ~ N(mu, sd^2): Cov(eps, x_t) / Var(x_t) * (x_t - E x_t).
+        return jnp.sqrt(1 - a) * (x_t - jnp.sqrt(a) * mu) / (a * sd**2 + 1 - a)
+
+    x = jax.jit(lambda k: sample(eps_oracle, s, k, (4000, 1), num_inference_steps=1000, method="ddpm"))(
+        jax.random.key(6)
+    )
+    x = np.asarray(x)[:, 0].astype(np.float64)
+    # Monte-Carlo std errors: mean sd/sqrt(N) ~ 0.005, std ~ sd/sqrt(2N) ~ 0.0034.
+    assert abs(x.mean() - mu) < 0.02
+    assert abs(x.std() - sd) < 0.015
+
+
+@pytest.mark.parametrize(
+    "kwargs",
+    [dict(num_inference_steps=0), dict(num_inference_steps=101), dict(num_inference_steps=-3),
+     dict(num_inference_steps=10, method="euler")],
+)
+def test_sample_bad_arguments(kwargs):
+    s = make_schedule("squaredcos_cap_v2", 100)
+    with pytest.raises(ValueError):
+        sample(lambda x, t: x, s, jax.random.key(0), (2, 3), **kwargs)
+
+
+def test_denoiser_shape_mismatch_raises():
+    s = make_schedule()
+    with pytest.raises(ValueError):
+        sample(lambda x, t: x[:, :1], s, jax.random.key(0), (2, 3), num_inference_steps=4)

@@ -1,0 +1,58 @@
+"""Learning-rate schedule and EMA against the reference formulas, re-derived here in float64."""
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpjax import optim
+
+
+def test_warmup_cosine_matches_closed_form():
+  cfg = optim.OptimConfig(lr=1e-4, warmup_steps=500, total_steps=10_000)
+  fn = optim.lr_schedule(cfg)
+  for step in [0, 1, 250, 499, 500, 501, 5250, 9999, 10_000, 12_000]:
+    if step < 500:
+      want = 1e-4 * step / 500
+    else:
+      progress = min((step - 500) / 9500, 1.0)
+      want = 1e-4 * 0.5 * (1 + math.cos(math.pi * progress))
+    assert float(fn(step)) == pytest.approx(want, rel=1e-5, abs=1e-12), step
+
+
+def test_reference_ema_decay_schedule():
+  cfg = optim.EMAConfig()
+  for step in [0, 1, 2, 3, 10, 1000, 10**6, 10**8]:
+    s = max(0, step - 1)
+    want = 0.0 if s <= 0 else min(max(1 - (1 + s) ** -0.75, 0.0), 0.9999)
+    assert float(optim.ema_decay(cfg, step)) == pytest.approx(want, rel=1e-6, abs=1e-7), step
+  assert float(optim.ema_decay(optim.EMAConfig(mode="fixed", decay=0.995), 7)) == \
+      pytest.approx(0.995)
+  with pytest.raises(ValueError):
+    optim.ema_decay(optim.EMAConfig(mode="bogus"), 1)
+
+
+def test_ema_update_is_the_convex_combination():
+  rng = np.random.default_rng(0)
+  e = {"w": rng.standard_normal((3, 4)).astype(np.float32)}
+  p = {"w": rng.standard_normal((3, 4)).astype(np.float32)}
+  out = optim.ema_update(jax.tree.map(jnp.asarray, e), jax.tree.map(jnp.asarray, p), 0.9)
+  np.testing.assert_allclose(out["w"], 0.9 * e["w"].astype(np.float64) + 0.1 * p["w"], rtol=1e-6)
+
+
+def test_adamw_first_step_and_clipping():
+  # First AdamW step with bias correction moves each weight by lr * sign(g) (|g| >> eps),
+  # plus decoupled weight decay lr * wd * w.
+  cfg = optim.OptimConfig(lr=1e-2, warmup_steps=0, total_steps=100, weight_decay=0.1,
+                          grad_clip_norm=0.0, schedule="constant")
+  tx = optim.make_optimizer(cfg)
+  w = jnp.array([1.0, -2.0, 3.0])
+  g = jnp.array([0.5, -0.1, 2.0])
+  upd, _ = tx.update(g, tx.init(w), w)
+  np.testing.assert_allclose(upd, -1e-2 * (np.sign(g) + 0.1 * np.asarray(w)), rtol=1e-4)
+  clipped = optim.make_optimizer(optim.OptimConfig(lr=1.0, warmup_steps=0, schedule="constant",
+                                                   grad_clip_norm=1.0, weight_decay=0.0))
+  # With clipping, the clipped gradient has norm 1; Adam's first step is still sign-like.
+  upd2, _ = clipped.update(g * 100, clipped.init(w), w)
+  np.testing.assert_allclose(upd2, -np.sign(g), rtol=1e-4)

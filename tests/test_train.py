@@ -1,0 +1,166 @@
+"""End-to-end training behaviour: multimodality, resume, data parallelism, bad input."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, tiny_config, write_bimodal, write_random
+
+
+def _quiet(*a, **k):
+  pass
+
+
+def _params(workdir, ema=False):
+  import jax
+  from dpjax import policy as policy_lib
+  _, params, _ = policy_lib.load(workdir, use_ema=ema)
+  return jax.tree.leaves(jax.device_get(params))
+
+
+def test_diffusion_samples_both_modes_where_regression_averages(tmp_path):
+  """The defining property of diffusion policies (Chi et al. Fig. 3) on a bimodal dataset."""
+  import jax
+  import jax.numpy as jnp
+  from dpjax import policy as policy_lib, train
+  data = write_bimodal(tmp_path / "bimodal")
+  common = dict(dataset=data, num_steps=300, batch_size=64, lr=3e-3, warmup_steps=20,
+                log_every=300, ckpt_every=300, ema="off", down_dims=(32, 64), step_embed_dim=32)
+  train.train(tiny_config(workdir=str(tmp_path / "dp"), **common), log=_quiet)
+  train.train(tiny_config(workdir=str(tmp_path / "bc"), policy="bc", **common), log=_quiet)
+
+  obs = jnp.tile(jnp.array([0.3, -0.2]), (256, 2, 1))
+  dp, dp_params, _ = policy_lib.load(str(tmp_path / "dp"))
+  chunks = dp.normalizer.unnormalize(
+      "action", dp.predict_chunk(dp_params, dp.condition(dp.normalizer.normalize("obs", obs)),
+                                 jax.random.PRNGKey(1)))
+  means = np.asarray(chunks).mean(axis=1)  # [256, 2]
+  mode_pos = np.linalg.norm(means - [0.8, 0.5], axis=1) < 0.2
+  mode_neg = np.linalg.norm(means + [0.8, 0.5], axis=1) < 0.2
+  assert mode_pos.mean() + mode_neg.mean() > 0.9, "samples should sit on one of the two modes"
+  assert 0.3 < mode_pos.mean() < 0.7, f"both modes in roughly equal shares, got {mode_pos.mean()}"
+
+  bc, bc_params, _ = policy_lib.load(str(tmp_path / "bc"))
+  bc_chunk = bc.normalizer.unnormalize(
+      "action", bc.predict_chunk(bc_params, bc.condition(bc.normalizer.normalize("obs", obs[:4])),
+                                 None))
+  bc_mean = np.asarray(bc_chunk).mean(axis=(0, 1))
+  # MSE regression lands between the modes: far from both, near their average (0, 0).
+  assert np.linalg.norm(bc_mean) < 0.3, bc_mean
+  assert min(np.linalg.norm(bc_mean - [0.8, 0.5]), np.linalg.norm(bc_mean + [0.8, 0.5])) > 0.6
+
+
+def test_resume_reproduces_uninterrupted_run(tmp_path, random_dataset):
+  from dpjax import train
+  full = tiny_config(workdir=str(tmp_path / "full"), dataset=random_dataset)
+  train.train(full, log=_quiet)
+  cut = full.replace(workdir=str(tmp_path / "cut"))
+  train.train(cut, log=_quiet, stop_at=3)        # preempted after the step-3 checkpoint
+  lines = []
+  train.train(cut, log=lines.append)             # restarted with the same workdir
+  assert any("resumed" in l and "step 3" in l for l in lines), lines
+  for a, b in zip(_params(full.workdir), _params(cut.workdir)):
+    np.testing.assert_array_equal(a, b)
+  for a, b in zip(_params(full.workdir, ema=True), _params(cut.workdir, ema=True)):
+    np.testing.assert_array_equal(a, b)
+
+
+def _run(args, env=None, timeout=300):
+  e = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+  e.update(env or {})
+  return subprocess.run([sys.executable, *args], cwd=ROOT, env=e, capture_output=True, text=True,
+                        timeout=timeout)
+
+
+def test_four_device_data_parallel_step_matches_one_device(tmp_path, random_dataset):
+  script = f"""
+import json, numpy as np, jax, sys
+sys.path.insert(0, {ROOT!r}); sys.path.insert(0, {os.path.join(ROOT, 'tests')!r})
+from conftest import tiny_config
+from dpjax import train, policy
+assert len(jax.devices()) == 4, jax.devices()
+out = {{}}
+for n in (1, 4):
+  cfg = tiny_config(workdir={str(tmp_path)!r} + f'/dev{{n}}', dataset={random_dataset!r},
+                    num_devices=n, num_steps=3, ckpt_every=3)
+  train.train(cfg, log=lambda *a: None)
+  _, p, _ = policy.load(cfg.workdir, use_ema=False)
+  out[n] = [np.asarray(x) for x in jax.tree.leaves(p)]
+err = max(float(np.max(np.abs(a - b)) / (np.max(np.abs(a)) + 1e-12)) for a, b in zip(out[1], out[4]))
+print(json.dumps({{'rel_err': err}}))
+"""
+  r = _run(["-c", script], env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
+  assert r.returncode == 0, r.stderr[-3000:]
+  err = json.loads(r.stdout.strip().splitlines()[-1])["rel_err"]
+  assert err < 1e-4, err
+
+
+@pytest.mark.parametrize("case", ["unknown_flag", "missing_dataset", "nan_dataset", "bad_horizon",
+                                  "short_episodes"])
+def test_train_cli_rejects_bad_input(tmp_path, case):
+  data = write_random(tmp_path / "data")
+  args = ["-m", "dpjax.train", f"--workdir={tmp_path / 'run'}", f"--dataset={data}",
+          "--obs_keys=state", "--down_dims=16,32", "--kernel_size=3", "--n_groups=4",
+          "--step_embed_dim=16", "--batch_size=8", "--num_steps=2", "--horizon=8", "--n_action=4"]
+  expect = None
+  if case == "unknown_flag":
+    args.append("--horizn=8")
+    expect = "horizn"
+  elif case == "missing_dataset":
+    args[2] = f"--dataset={tmp_path / 'nope'}"
+    expect = "nope"
+  elif case == "nan_dataset":
+    from dpjax.data import EpisodeStore
+    bad = write_random(tmp_path / "bad")
+    store = EpisodeStore.load(bad)
+    store.data["action"][5, 1] = np.nan
+    # Bypass the writer's validation the way a buggy external tool would.
+    np.savez(os.path.join(bad, "data.npz"), **{f"data/{k}": v for k, v in store.data.items()},
+             episode_ends=store.episode_ends)
+    args[2] = f"--dataset={bad}"
+    expect = "nan"
+  elif case == "bad_horizon":
+    args += ["--horizon=10", "--n_action=4", "--down_dims=16,32,64"]
+    expect = "horizon"
+  elif case == "short_episodes":
+    args += ["--horizon=32", "--n_action=8", "--n_obs=2"]
+    expect = "short"
+  r = _run(args)
+  assert r.returncode != 0, r.stdout[-2000:]
+  assert expect in (r.stderr + r.stdout).lower(), r.stderr[-2000:]
+  assert "Traceback" not in r.stderr, r.stderr[-3000:]
+
+
+def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
+  from dpjax import train
+  cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, num_steps=3)
+  train.train(cfg, log=_quiet)
+  with pytest.raises(ValueError, match="down_dims"):
+    train.train(cfg.replace(down_dims=(16, 64), num_steps=6), log=_quiet)
+  # The policy loader names mismatching parameter shapes when the stored config is bypassed.
+  import jax
+  from dpjax import checkpoint, policy as policy_lib, state as state_lib
+  from dpjax.data.normalize import Normalizer
+  _, meta = checkpoint.read_meta(cfg.workdir)
+  other = cfg.replace(down_dims=(16, 64))
+  pol = policy_lib.make_policy(other, Normalizer.from_dict(meta["normalizer"]), 3, 2)
+  abstract = jax.eval_shape(lambda: state_lib.init_state(pol, other, jax.random.PRNGKey(0), 3))
+  with pytest.raises(checkpoint.CheckpointError, match="does not match"):
+    checkpoint.restore_state(cfg.workdir, abstract)
+
+
+def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, random_dataset):
+  from dpjax import checkpoint, train
+  # A learning rate that diverges within a few steps; every step is a checkpoint candidate.
+  cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, num_steps=40,
+                    lr=1e12, warmup_steps=0, grad_clip_norm=0.0, log_every=1, ckpt_every=1)
+  with pytest.raises(train.TrainingError, match="last good checkpoint is step"):
+    train.train(cfg, log=_quiet)
+  step, meta = checkpoint.read_meta(cfg.workdir)
+  assert np.isfinite(meta["metrics"]["loss"])
+  assert all(np.all(np.isfinite(p)) for p in _params(cfg.workdir))
