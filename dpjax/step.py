@@ -12,6 +12,11 @@ import optax
 from dpjax import data as data_lib, optim
 
 
+def _global_norm(tree):
+  norm = getattr(getattr(optax, "tree", None), "norm", None)  # optax >= 0.2.5; older: global_norm
+  return norm(tree) if norm is not None else optax.global_norm(tree)
+
+
 def make_batch(data, windows, key, batch_size: int, n_obs: int, horizon: int, sharding=None):
   """Sample `batch_size` windows; obs keeps the first n_obs frames, action the whole horizon."""
   rows = data_lib.sample_rows(key, windows.shape[0], batch_size)
@@ -34,7 +39,7 @@ def make_train_step(policy, tx, ema_cfg: optim.EMAConfig, lr_fn, batch_size: int
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)
     ema = optim.ema_update(state.ema_params, params, optim.ema_decay(ema_cfg, state.step))
-    metrics = {"loss": loss, "grad_norm": optax.global_norm(grads), "lr": lr_fn(state.step)}
+    metrics = {"loss": loss, "grad_norm": _global_norm(grads), "lr": lr_fn(state.step)}
     return state.replace(step=state.step + 1, params=params, ema_params=ema,
                          opt_state=opt_state), metrics
 

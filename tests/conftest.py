@@ -29,8 +29,9 @@ def write_bimodal(path, n_episodes=40, length=12, seed=0):
   eps = []
   for i in range(n_episodes):
     sign = 1.0 if i % 2 == 0 else -1.0
-    # The observation carries no information about the mode (a constant plus tiny noise).
-    obs = np.tile([0.3, -0.2], (length, 1)) + 1e-3 * rng.standard_normal((length, 2))
+    # The observation carries no information about the mode: it is constant (min == max, which
+    # the normaliser must also survive).
+    obs = np.tile([0.3, -0.2], (length, 1))
     act = np.tile(sign * np.array([0.8, 0.5]), (length, 1))
     eps.append({"obs/state": obs.astype(np.float32), "action": act.astype(np.float32)})
   store = EpisodeStore.from_episodes(eps, {"env": "synthetic_bimodal", "seed": seed})

@@ -29,8 +29,11 @@ def test_diffusion_samples_both_modes_where_regression_averages(tmp_path):
   import jax.numpy as jnp
   from dpjax import policy as policy_lib, train
   data = write_bimodal(tmp_path / "bimodal")
-  common = dict(dataset=data, num_steps=300, batch_size=64, lr=3e-3, warmup_steps=20,
-                log_every=300, ckpt_every=300, ema="off", down_dims=(32, 64), step_embed_dim=32)
+  # Reference diffusion settings (100 training steps, DDIM-10); the tiny net needs ~1k steps for
+  # the deterministic DDIM sampler to land on the modes (DDPM gets there sooner).
+  common = dict(dataset=data, num_steps=1200, batch_size=64, lr=1e-3, warmup_steps=20,
+                log_every=1200, ckpt_every=1200, ema="off", down_dims=(32, 64), step_embed_dim=32,
+                num_train_timesteps=100, num_inference_steps=10, sampler="ddim")
   train.train(tiny_config(workdir=str(tmp_path / "dp"), **common), log=_quiet)
   train.train(tiny_config(workdir=str(tmp_path / "bc"), policy="bc", **common), log=_quiet)
 
@@ -112,7 +115,7 @@ def test_train_cli_rejects_bad_input(tmp_path, case):
     args.append("--horizn=8")
     expect = "horizn"
   elif case == "missing_dataset":
-    args[2] = f"--dataset={tmp_path / 'nope'}"
+    args[3] = f"--dataset={tmp_path / 'nope'}"
     expect = "nope"
   elif case == "nan_dataset":
     from dpjax.data import EpisodeStore
@@ -122,7 +125,7 @@ def test_train_cli_rejects_bad_input(tmp_path, case):
     # Bypass the writer's validation the way a buggy external tool would.
     np.savez(os.path.join(bad, "data.npz"), **{f"data/{k}": v for k, v in store.data.items()},
              episode_ends=store.episode_ends)
-    args[2] = f"--dataset={bad}"
+    args[3] = f"--dataset={bad}"
     expect = "nan"
   elif case == "bad_horizon":
     args += ["--horizon=10", "--n_action=4", "--down_dims=16,32,64"]

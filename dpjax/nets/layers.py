@@ -23,7 +23,12 @@ from jax import lax
 Dtype = Any
 Array = jax.Array
 
-CONV_IMPLS = ("im2col", "xla")
+CONV_IMPLS = ("auto", "im2col", "taps", "xla")
+# Below this input width a per-tap matmul is too thin to be efficient; "taps" uses im2col.
+TAPS_MIN_CHANNELS = 32
+# "auto" uses "taps" from this many rows (batch * length) on, else "im2col": with few
+# rows a conv streams its weights once and one matmul does that best.
+AUTO_TAPS_MIN_ROWS = 256
 
 
 def mish(x: Array) -> Array:
@@ -139,6 +144,14 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
         xc = x.astype(dtype)
         cols = jnp.concatenate([_shift(xc, j - p) for j in range(k)], axis=-1)
         return _matmul(cols, kernel.reshape(k * cin, cout), dtype)
+    if impl == "auto":
+        impl = "taps" if x.shape[0] * x.shape[1] >= AUTO_TAPS_MIN_ROWS else "im2col"
+    if impl == "taps":
+        if k == 1:
+            return _matmul(x, kernel[0], dtype)
+        if cin < TAPS_MIN_CHANNELS:
+            return conv1d_same(x, kernel, dtype, "im2col")
+        return _conv_taps(x.astype(dtype), kernel, dtype)
     if impl == "xla":
         return lax.conv_general_dilated(
             x.astype(dtype),
@@ -149,6 +162,32 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
             preferred_element_type=jnp.float32,
         )
     raise ValueError(f"unknown conv impl {impl!r}; choose one of {CONV_IMPLS}")
+
+
+def _conv_taps(x: Array, kernel: Array, dtype: Dtype) -> Array:
+    """Stride-1 'same' conv as one matmul per tap on the rows the tap reaches.
+
+    Tap ``j`` (offset ``o = j - k//2``) adds ``x[t + o] @ kernel[j]`` to the
+    outputs ``t`` with ``0 <= t + o < T``, so it only multiplies those
+    ``T - |o|`` rows: the zero padding is never multiplied (im2col multiplies
+    it, which is 30% of the work at ``T = 4, k = 5``).
+    """
+    k = kernel.shape[0]
+    T = x.shape[1]
+    p = k // 2
+    out = None
+    for j in range(k):
+        o = j - p
+        n = T - abs(o)
+        if n <= 0:
+            continue
+        src = x[:, max(o, 0):max(o, 0) + n]
+        y = _matmul(src, kernel[j], dtype)
+        lo = max(-o, 0)
+        if n < T:
+            y = jnp.pad(y, ((0, 0), (lo, T - n - lo), (0, 0)))
+        out = y if out is None else out + y
+    return out
 
 
 def downsample_conv(x: Array, kernel: Array, dtype: Optional[Dtype] = None) -> Array:

@@ -75,14 +75,18 @@ class PushTConfig:
   integer_reset: bool = False
   # reset_to_state applies the legacy placement too (for the reference datasets' states).
   legacy_reset_to_state: bool = False
-  # MJX Newton solver iterations and line-search iterations per substep.
-  solver_iterations: int = 4
-  ls_iterations: int = 4
+  # MJX Newton solver iterations and line-search iterations per substep (2/2: as accurate as
+  # 4/4 against the reference, 1.5x faster; 1/1 drifts by pixels within 5 s).
+  solver_iterations: int = 2
+  ls_iterations: int = 2
   # Contact solref (time constant s, damping ratio): 2 * sim_dt is the stiffest allowed.
   contact_timeconst: float = 0.02
   contact_dampratio: float = 1.0
-  # Contact solimp (d0, dmax, width in model units of 128 px): near-hard contacts.
-  contact_solimp: tuple = (0.99, 0.99, 0.001)
+  # Contact solimp (d0, dmax, width in model units of 128 px): near-hard contacts (fits the
+  # reference best among those tried; a 0.03 s time constant lags it by ~2 px).
+  contact_solimp: tuple = (0.95, 0.99, 0.001)
+  # Block-wall contact solimp: as hard as MuJoCo allows, so walls win against the agent.
+  wall_solimp: tuple = (0.9999, 0.9999, 0.001)
 
 
 class PushTEnv(base.Env):
@@ -93,7 +97,7 @@ class PushTEnv(base.Env):
     c = self.config
     self.physics = physics.Physics(c.sim_dt, c.substeps, c.kp, c.kv, c.solver_iterations,
                                    c.ls_iterations, c.contact_timeconst, c.contact_dampratio,
-                                   tuple(c.contact_solimp))
+                                   tuple(c.contact_solimp), tuple(c.wall_solimp))
 
   @staticmethod
   def default_config() -> PushTConfig:

@@ -23,7 +23,13 @@ Here:
   504); they collide with the block only. All contacts are frictionless (condim 1).
 * Contacts use ``solref = (2 * dt, 1)`` -- the stiffest time constant MuJoCo allows, for which
   the constraint's reference acceleration cancels the approach velocity in one step, like
-  pymunk's inelastic impulse -- and ``solimp = (0.99, 0.99, ...)`` (near-hard).
+  pymunk's inelastic impulse -- and ``solimp = (0.95, 0.99, ...)`` (near-hard); 2 Newton
+  iterations per substep. (Chosen by envs/pusht/fidelity.py against gym-pusht.)
+* Block-wall contacts are much harder (``solimp`` 0.9999, taking precedence through geom
+  priority) than agent-block ones: when the kinematic agent squeezes the block against a wall
+  (the agent's disk reaches 8 px past the wall faces), the agent sinks into the block instead
+  of driving the block through the wall. pymunk resolves such a squeeze erratically (the block
+  jumps several pixels per substep), so trajectories there are not expected to agree.
 * Internally lengths are in units of 128 pixels (a power of two, so converting to and from
   pixels is exact in floating point and a block at rest stays bit-identical).
 """
@@ -63,7 +69,8 @@ class PhysState:
 
 def model_xml(sim_dt: float, solver_iterations: int, ls_iterations: int,
               contact_timeconst: float, contact_dampratio: float,
-              contact_solimp: tuple[float, float, float]) -> str:
+              contact_solimp: tuple[float, float, float],
+              wall_solimp: tuple[float, float, float] = (0.9999, 0.9999, 0.001)) -> str:
   """The MJCF of the Push-T scene (lengths in units of UNIT pixels)."""
   u = 1.0 / UNIT
   bar, stem = (geometry.BLOCK_BOXES * u).tolist()  # (xmin, ymin, xmax, ymax) in the block frame
@@ -78,6 +85,8 @@ def model_xml(sim_dt: float, solver_iterations: int, ls_iterations: int,
   cog = (geometry.BLOCK_COG * u).tolist()
   inertia_z = float(geometry.BLOCK_INERTIA * u * u)
   solimp = " ".join(repr(float(x)) for x in contact_solimp)
+  wall = ('contype="1" conaffinity="0" priority="1" solimp="'
+          + " ".join(repr(float(x)) for x in wall_solimp) + '"')
   return f"""
 <mujoco model="pusht">
   <compiler angle="radian" autolimits="true"/>
@@ -92,10 +101,10 @@ def model_xml(sim_dt: float, solver_iterations: int, ls_iterations: int,
           solimp="{solimp}"/>
   </default>
   <worldbody>
-    <geom name="wall_x_lo" type="plane" size="0 0 1" pos="{lo!r} 0 0" zaxis="1 0 0" contype="1" conaffinity="0"/>
-    <geom name="wall_x_hi" type="plane" size="0 0 1" pos="{hi!r} 0 0" zaxis="-1 0 0" contype="1" conaffinity="0"/>
-    <geom name="wall_y_lo" type="plane" size="0 0 1" pos="0 {lo!r} 0" zaxis="0 1 0" contype="1" conaffinity="0"/>
-    <geom name="wall_y_hi" type="plane" size="0 0 1" pos="0 {hi!r} 0" zaxis="0 -1 0" contype="1" conaffinity="0"/>
+    <geom name="wall_x_lo" type="plane" size="0 0 1" pos="{lo!r} 0 0" zaxis="1 0 0" {wall}/>
+    <geom name="wall_x_hi" type="plane" size="0 0 1" pos="{hi!r} 0 0" zaxis="-1 0 0" {wall}/>
+    <geom name="wall_y_lo" type="plane" size="0 0 1" pos="0 {lo!r} 0" zaxis="0 1 0" {wall}/>
+    <geom name="wall_y_hi" type="plane" size="0 0 1" pos="0 {hi!r} 0" zaxis="0 -1 0" {wall}/>
     <body name="agent">
       <joint name="agent_x" type="slide" axis="1 0 0"/>
       <joint name="agent_y" type="slide" axis="0 1 0"/>
@@ -121,13 +130,14 @@ class Physics:
 
   def __init__(self, sim_dt: float, substeps: int, kp: float, kv: float,
                solver_iterations: int, ls_iterations: int, contact_timeconst: float,
-               contact_dampratio: float, contact_solimp: tuple[float, float, float]):
+               contact_dampratio: float, contact_solimp: tuple[float, float, float],
+               wall_solimp: tuple[float, float, float] = (0.9999, 0.9999, 0.001)):
     self.sim_dt = float(sim_dt)
     self.substeps = int(substeps)
     self.kp, self.kv = float(kp), float(kv)
     self.mj_model = mujoco.MjModel.from_xml_string(model_xml(
         sim_dt, solver_iterations, ls_iterations, contact_timeconst, contact_dampratio,
-        contact_solimp))
+        contact_solimp, wall_solimp))
     self.model = mjx.put_model(self.mj_model)
     self._data0 = mjx.make_data(self.model)
 
