@@ -89,6 +89,12 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
   except Exception as e:
     raise CheckpointError(f"checkpoint {directory} step {step}: cannot read ({e})") from e
   _check_shapes(stored, abstract_state, f"{directory} step {step}")
+  # A checkpoint written on N devices (or hosts) restores onto this process's devices: leaves
+  # without a target sharding go to the first local device.
+  local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+  abstract_state = jax.tree.map(
+      lambda x: x if getattr(x, "sharding", None) is not None
+      else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local), abstract_state)
   try:
     restored = mngr.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(abstract_state)))["state"]

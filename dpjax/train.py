@@ -23,6 +23,13 @@ config_lib.define_flags()
 FLAGS = flags.FLAGS
 
 
+def _distributed_ready() -> bool:
+  # Must not touch the backend: jax.distributed.initialize() has to come before any device query.
+  import jax
+  check = getattr(jax.distributed, "is_initialized", None)
+  return bool(check()) if check is not None else False
+
+
 class TrainingError(RuntimeError):
   """A run that cannot go on (diverged loss, unusable data); the message says why."""
 
@@ -47,7 +54,9 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     raise ValueError("--workdir is required (the run directory for checkpoints and metrics)")
   if not cfg.dataset:
     raise ValueError("--dataset is required (a directory written by `python -m dpjax.collect`)")
-  if cfg.coordinator_address and jax.process_count() == 1 and cfg.num_processes > 1:
+  if cfg.coordinator_address and cfg.num_processes > 1 and not _distributed_ready():
+    if "jax_cpu_collectives_implementation" in jax.config.values:
+      jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU-only hosts, tests
     jax.distributed.initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
   is_main = jax.process_index() == 0
   os.makedirs(cfg.workdir, exist_ok=True)

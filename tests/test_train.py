@@ -103,6 +103,39 @@ print(json.dumps({{'rel_err': err}}))
   assert err < 1e-4, err
 
 
+def test_two_process_run_matches_single_process(tmp_path, random_dataset):
+  """Multi-host data parallelism via jax.distributed, two CPU processes on localhost."""
+  import socket
+  from dpjax import train
+  with socket.socket() as s:
+    s.bind(("localhost", 0))
+    port = s.getsockname()[1]
+  script = f"""
+import sys
+sys.path.insert(0, {ROOT!r}); sys.path.insert(0, {os.path.join(ROOT, 'tests')!r})
+from conftest import tiny_config
+from dpjax import train
+cfg = tiny_config(workdir={str(tmp_path / 'mh')!r}, dataset={random_dataset!r}, num_steps=3,
+                  ckpt_every=3, coordinator_address='localhost:{port}', num_processes=2,
+                  process_id=int(sys.argv[1]))
+train.train(cfg, log=lambda *a: None)
+import jax
+print('processes', jax.process_count(), 'devices', len(jax.devices()))
+"""
+  e = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+  procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=e, text=True,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in range(2)]
+  outs = [p.communicate(timeout=300) for p in procs]
+  for p, (out, err) in zip(procs, outs):
+    assert p.returncode == 0, err[-3000:]
+    assert "processes 2 devices 2" in out, out
+  single = tiny_config(workdir=str(tmp_path / "single"), dataset=random_dataset, num_steps=3,
+                       ckpt_every=3)
+  train.train(single, log=_quiet)
+  for a, b in zip(_params(single.workdir), _params(str(tmp_path / "mh"))):
+    np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-6)
+
+
 @pytest.mark.parametrize("case", ["unknown_flag", "missing_dataset", "nan_dataset", "bad_horizon",
                                   "short_episodes"])
 def test_train_cli_rejects_bad_input(tmp_path, case):

@@ -136,22 +136,14 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
         raise ValueError(f"conv kernel size must be odd to keep the length, got {k}")
     if x.shape[-1] != cin:
         raise ValueError(f"conv input has {x.shape[-1]} channels, kernel expects {cin}")
+    if impl not in CONV_IMPLS:
+        raise ValueError(f"unknown conv impl {impl!r}; choose one of {CONV_IMPLS}")
     dtype = _compute_dtype(dtype, x, kernel)
     p = k // 2
-    if impl == "im2col":
-        if k == 1:
-            return _matmul(x, kernel[0], dtype)
-        xc = x.astype(dtype)
-        cols = jnp.concatenate([_shift(xc, j - p) for j in range(k)], axis=-1)
-        return _matmul(cols, kernel.reshape(k * cin, cout), dtype)
     if impl == "auto":
         impl = "taps" if x.shape[0] * x.shape[1] >= AUTO_TAPS_MIN_ROWS else "im2col"
-    if impl == "taps":
-        if k == 1:
-            return _matmul(x, kernel[0], dtype)
-        if cin < TAPS_MIN_CHANNELS:
-            return conv1d_same(x, kernel, dtype, "im2col")
-        return _conv_taps(x.astype(dtype), kernel, dtype)
+    if impl == "taps" and cin < TAPS_MIN_CHANNELS:
+        impl = "im2col"
     if impl == "xla":
         return lax.conv_general_dilated(
             x.astype(dtype),
@@ -161,7 +153,13 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
             dimension_numbers=("NWC", "WIO", "NWC"),
             preferred_element_type=jnp.float32,
         )
-    raise ValueError(f"unknown conv impl {impl!r}; choose one of {CONV_IMPLS}")
+    if k == 1:
+        return _matmul(x, kernel[0], dtype)
+    xc = x.astype(dtype)
+    if impl == "taps":
+        return _conv_taps(xc, kernel, dtype)
+    cols = jnp.concatenate([_shift(xc, j - p) for j in range(k)], axis=-1)
+    return _matmul(cols, kernel.reshape(k * cin, cout), dtype)
 
 
 def _conv_taps(x: Array, kernel: Array, dtype: Dtype) -> Array:

@@ -181,6 +181,8 @@ class PushTEnv(base.Env):
 
   # ---- helpers ---------------------------------------------------------------------------
   def _initial_state(self, agent_pos, block_pose, rng) -> base.State:
+    if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
+      rng = jax.random.key_data(rng)  # raw uint32 keys: plain arrays for jnp.where & co.
     phys = physics.PhysState(agent_pos=jnp.asarray(agent_pos, jnp.float32),
                              agent_vel=jnp.zeros(2, jnp.float32),
                              block_pose=_wrap_pose(jnp.asarray(block_pose, jnp.float32)))

@@ -11,6 +11,13 @@ reports how far the block poses drift apart after 10 and 50 control steps (1 s a
 The reference side sets the state exactly (angle first, then position, so ``body.position``
 is the given origin; no legacy shift and no settling step), then calls ``PushTEnv.step``.
 This file must stay importable without jax (the reference venv has none).
+
+Measured (50 episodes, seed 0, gym-pusht 0.1.8 / pymunk 6.11, default config): the block's
+centre of gravity moved a median 30 px (1 s) and 125 px (5 s) in the reference; the MJX block
+was within median 0.05 px / p90 0.17 px of it after 1 s and median 0.12 px / p90 0.49 px after
+5 s (angles: median 0.03 / 0.10 deg, p90 0.10 / 0.53 deg). 3 of 50 episodes diverge (> 5 px):
+each is a block squeezed between the agent and a wall, where pymunk's solver makes the block
+jump by pixels per substep and the outcome (which way the block turns) bifurcates.
 """
 from __future__ import annotations
 
@@ -29,7 +36,8 @@ _COG = np.array([0.0, 45.0])
 def scripted_episodes(n_episodes: int, n_steps: int = 50, seed: int = 0):
   """Initial states [N, 5] and actions [N, T, 2] of pushes that engage the block.
 
-  The block gets a random pose; the agent starts 100 px from the block's centre of gravity
+  The block gets a random pose (origin in [150, 360]^2, so some pushes reach a wall); the
+  agent starts 100 px from the block's centre of gravity
   along a random direction d and its target moves through the centre of gravity to 100 px
   past it (speed 60-140 px/s), then towards a random point of the board.
   """
@@ -120,6 +128,7 @@ def compare(ref: np.ndarray, ours: np.ndarray, states: np.ndarray, at=(10, 50)) 
         cog_err_px_median=float(np.median(dpos[:, k])),
         cog_err_px_p90=float(np.percentile(dpos[:, k], 90)),
         cog_err_px_max=float(np.max(dpos[:, k])),
+        frac_cog_err_over_5px=float(np.mean(dpos[:, k] > 5.0)),
         angle_err_deg_median=float(np.median(dang[:, k])),
         angle_err_deg_p90=float(np.percentile(dang[:, k], 90)),
         angle_err_deg_max=float(np.max(dang[:, k])),

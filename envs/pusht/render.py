@@ -11,6 +11,8 @@ LightGray (segments of radius 2); block T filled 1.2 x LightSlateGray with a Lig
 outline of half-width 2 around each of its two rectangles (hence the line across the T where
 bar and stem meet); agent RoyalBlue disk of radius 15 with a lighter disk of radius 11.
 (pymunk's red contact-point dots, drawn while the agent touches the block, are left out.)
+Against gym-pusht's own 96 x 96 images of four states: mean |difference| 0.8 / 255 per
+channel, 0.4% of pixels off by more than 30 (edge pixels of slanted polygon sides).
 """
 from __future__ import annotations
 

@@ -1,0 +1,355 @@
+"""ConditionalUnet1D vs the reference architecture and a float64 numpy forward."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from dpjax.nets import UNET_DEFAULTS, count_params, make_denoiser
+from dpjax.nets.layers import (
+    CONV_IMPLS,
+    conv1d_same,
+    downsample_conv,
+    group_norm,
+    mish,
+    sinusoidal_embedding,
+    upsample_polyphase,
+)
+
+SMALL = dict(diffusion_step_embed_dim=8, down_dims=(8, 16), kernel_size=3, n_groups=2, cond_predict_scale=True)
+# Wide enough (>= 32 input channels) that the "taps" convolutions are exercised.
+WIDE = dict(diffusion_step_embed_dim=16, down_dims=(32, 64), kernel_size=5, n_groups=4, cond_predict_scale=True)
+
+
+def _inputs(B, T, Da, Dc, seed=0):
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((B, T, Da)).astype(np.float32)
+    t = rng.integers(0, 100, size=(B,)).astype(np.int32)
+    c = rng.standard_normal((B, Dc)).astype(np.float32)
+    return x, t, c
+
+
+def _init(model, x, t, c, seed=0):
+    return model.init(jax.random.key(seed), jnp.asarray(x), jnp.asarray(t), jnp.asarray(c))["params"]
+
+
+# ---------------------------------------------------------------- numpy float64 reference
+def np_mish(x):
+    return x * np.tanh(np.logaddexp(0.0, x))
+
+
+def np_dense(p, x):
+    return x @ np.asarray(p["kernel"], np.float64) + np.asarray(p["bias"], np.float64)
+
+
+def np_conv1d(p, x):
+    """torch Conv1d(k, stride 1, padding k//2): out[t] = sum_j xpad[t + j] W[j] + b."""
+    w = np.asarray(p["kernel"], np.float64)
+    k = w.shape[0]
+    T = x.shape[1]
+    xp = np.pad(x, ((0, 0), (k // 2, k // 2), (0, 0)))
+    out = sum(np.einsum("btc,co->bto", xp[:, j:j + T], w[j]) for j in range(k))
+    return out + np.asarray(p["bias"], np.float64)
+
+
+def np_downsample(p, x):
+    """torch Conv1d(C, C, 3, stride=2, padding=1)."""
+    w = np.asarray(p["kernel"], np.float64)
+    T = x.shape[1]
+    xp = np.pad(x, ((0, 0), (1, 1), (0, 0)))
+    n_out = (T + 2 - 3) // 2 + 1
+    out = np.zeros((x.shape[0], n_out, w.shape[2]))
+    for m in range(n_out):
+        for j in range(3):
+            out[:, m] += xp[:, 2 * m + j] @ w[j]
+    return out + np.asarray(p["bias"], np.float64)
+
+
+def np_conv_transpose(p, x):
+    """torch ConvTranspose1d(C, C, 4, stride=2, padding=1) from its definition.
+
+    Input step i scatters x[i] @ W[j] to full-output position 2 i + j; the
+    padding then crops one position from each end (length 2T + 2 -> 2T).
+    """
+    w = np.asarray(p["kernel"], np.float64)
+    B, T, _ = x.shape
+    full = np.zeros((B, 2 * (T - 1) + 4, w.shape[2]))
+    for i in range(T):
+        for j in range(4):
+            full[:, 2 * i + j] += x[:, i] @ w[j]
+    return full[:, 1:1 + 2 * T] + np.asarray(p["bias"], np.float64)
+
+
+def np_group_norm(p, x, groups, eps=1e-5):
+    B, T, C = x.shape
+    g = x.reshape(B, T, groups, C // groups)
+    mean = g.mean(axis=(1, 3), keepdims=True)
+    var = ((g - mean) ** 2).mean(axis=(1, 3), keepdims=True)
+    y = ((g - mean) / np.sqrt(var + eps)).reshape(B, T, C)
+    return y * np.asarray(p["scale"], np.float64) + np.asarray(p["bias"], np.float64)
+
+
+def np_conv_block(p, x, groups):
+    return np_mish(np_group_norm(p["norm"], np_conv1d(p["conv"], x), groups))
+
+
+def np_res_block(p, x, cond, groups, out_ch, predict_scale):
+    h = np_conv_block(p["block_0"], x, groups)
+    embed = np_dense(p["film"], np_mish(cond))
+    if predict_scale:
+        scale, bias = embed[:, :out_ch], embed[:, out_ch:]
+        h = scale[:, None] * h + bias[:, None]
+    else:
+        h = h + embed[:, None]
+    h = np_conv_block(p["block_1"], h, groups)
+    res = np_conv1d(p["residual"], x) if "residual" in p else x
+    return h + res
+
+
+def np_sinusoidal(t, dim):
+    half = dim // 2
+    scale = math.log(10000.0) / (half - 1)
+    freqs = np.exp(np.arange(half) * -scale)
+    args = np.asarray(t, np.float64)[:, None] * freqs[None]
+    return np.concatenate([np.sin(args), np.cos(args)], axis=-1)
+
+
+def np_unet(params, x, t, cond, cfg):
+    """ConditionalUnet1D.forward of diffusion_policy, written against the param tree."""
+    dims = tuple(cfg["down_dims"])
+    groups = cfg["n_groups"]
+    ps = cfg["cond_predict_scale"]
+    x = np.asarray(x, np.float64)
+    emb = np_sinusoidal(t, cfg["diffusion_step_embed_dim"])
+    emb = np_dense(params["step_encoder_dense_1"], np_mish(np_dense(params["step_encoder_dense_0"], emb)))
+    cond = np.concatenate([emb, np.asarray(cond, np.float64)], axis=-1)
+    skips = []
+    h = x
+    for i, d in enumerate(dims):
+        h = np_res_block(params[f"down_{i}_res_0"], h, cond, groups, d, ps)
+        h = np_res_block(params[f"down_{i}_res_1"], h, cond, groups, d, ps)
+        skips.append(h)
+        if i < len(dims) - 1:
+            h = np_downsample(params[f"down_{i}_downsample"], h)
+    h = np_res_block(params["mid_0"], h, cond, groups, dims[-1], ps)
+    h = np_res_block(params["mid_1"], h, cond, groups, dims[-1], ps)
+    for i, d in enumerate(reversed(dims[:-1])):
+        h = np.concatenate([h, skips.pop()], axis=-1)
+        h = np_res_block(params[f"up_{i}_res_0"], h, cond, groups, d, ps)
+        h = np_res_block(params[f"up_{i}_res_1"], h, cond, groups, d, ps)
+        h = np_conv_transpose(params[f"up_{i}_upsample"], h)
+    h = np_conv_block(params["final_block"], h, groups)
+    return np_conv1d(params["final_conv"], h)
+
+
+def _randomize(params, seed=1):
+    """Perturb every leaf (GroupNorm's ones/zeros included) so no term is trivially zero."""
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.key(seed), len(leaves))
+    new = [l + 0.1 * jax.random.normal(k, l.shape, l.dtype) for l, k in zip(leaves, keys)]
+    return jax.tree.unflatten(tree, new)
+
+
+# ---------------------------------------------------------------- parameter count / tree
+def ref_param_count(Da, Dc, dsed, dims, k, predict_scale):
+    """Parameter count of diffusion_policy's ConditionalUnet1D, from its layer list."""
+    conv = lambda ci, co, kk: ci * co * kk + co
+    lin = lambda i, o: i * o + o
+    gn = lambda c: 2 * c
+    cond_dim = dsed + Dc
+
+    def res(ci, co):
+        n = conv(ci, co, k) + gn(co) + conv(co, co, k) + gn(co)
+        n += lin(cond_dim, 2 * co if predict_scale else co)
+        return n + (conv(ci, co, 1) if ci != co else 0)
+
+    n = lin(dsed, 4 * dsed) + lin(4 * dsed, dsed)
+    all_dims = (Da,) + tuple(dims)
+    in_out = list(zip(all_dims[:-1], all_dims[1:]))
+    for i, (a, b) in enumerate(in_out):
+        n += res(a, b) + res(b, b) + (conv(b, b, 3) if i < len(in_out) - 1 else 0)
+    n += 2 * res(dims[-1], dims[-1])
+    for a, b in reversed(in_out[1:]):
+        n += res(2 * b, a) + res(a, a) + conv(a, a, 4)  # ConvTranspose1d(a, a, 4): same count
+    return n + conv(dims[0], dims[0], k) + gn(dims[0]) + conv(dims[0], Da, 1)
+
+
+def test_reference_param_count_push_t():
+    model = make_denoiser("unet1d", 2, 40, 16)
+    x = jax.ShapeDtypeStruct((2, 16, 2), jnp.float32)
+    t = jax.ShapeDtypeStruct((2,), jnp.int32)
+    c = jax.ShapeDtypeStruct((2, 40), jnp.float32)
+    shapes = jax.eval_shape(model.init, jax.random.key(0), x, t, c)["params"]
+    assert count_params(shapes) == 65_783_298
+    assert ref_param_count(2, 40, 256, (256, 512, 1024), 5, True) == 65_783_298
+    # Layer-for-layer spot checks of the reference widths.
+    assert shapes["up_0_res_0"]["block_0"]["conv"]["kernel"].shape == (5, 2048, 512)
+    assert shapes["up_0_res_0"]["residual"]["kernel"].shape == (1, 2048, 512)
+    assert shapes["up_1_res_0"]["film"]["kernel"].shape == (296, 512)
+    assert shapes["down_1_downsample"]["kernel"].shape == (3, 512, 512)
+    assert shapes["up_1_upsample"]["kernel"].shape == (4, 256, 256)
+    assert "down_2_downsample" not in shapes and "residual" not in shapes["mid_0"]
+    assert shapes["final_conv"]["kernel"].shape == (1, 256, 2)
+
+
+@pytest.mark.parametrize(
+    "Da,Dc,dsed,dims,k,ps",
+    [(2, 40, 256, (256, 512, 1024), 5, False), (3, 10, 16, (16, 32), 3, True), (7, 0, 32, (32, 64, 128, 256), 5, True)],
+)
+def test_param_count_matches_formula(Da, Dc, dsed, dims, k, ps):
+    model = make_denoiser("unet1d", Da, Dc, 16, diffusion_step_embed_dim=dsed, down_dims=dims,
+                          kernel_size=k, n_groups=8, cond_predict_scale=ps)
+    args = [jax.ShapeDtypeStruct((1, 16, Da), jnp.float32), jax.ShapeDtypeStruct((1,), jnp.int32)]
+    if Dc:
+        args.append(jax.ShapeDtypeStruct((1, Dc), jnp.float32))
+    shapes = jax.eval_shape(model.init, jax.random.key(0), *args)["params"]
+    assert count_params(shapes) == ref_param_count(Da, Dc, dsed, dims, k, ps)
+
+
+# ---------------------------------------------------------------- forward
+@pytest.mark.parametrize(
+    "dims,k,groups,T",
+    [((8, 16), 3, 4, 8), ((8, 16, 32), 5, 4, 16), ((16, 32, 64), 3, 4, 32), ((12,), 5, 4, 8)],
+)
+def test_output_shapes(dims, k, groups, T):
+    model = make_denoiser("unet1d", 3, 5, T, diffusion_step_embed_dim=8, down_dims=dims, kernel_size=k,
+                          n_groups=groups)
+    x, t, c = _inputs(2, T, 3, 5)
+    params = _init(model, x, t, c)
+    y = model.apply({"params": params}, x, t, c)
+    assert y.shape == (2, T, 3) and y.dtype == jnp.float32
+    assert np.all(np.isfinite(np.asarray(y)))
+
+
+@pytest.mark.parametrize("cfg,B", [(SMALL, 3), (WIDE, 32)])
+@pytest.mark.parametrize("impl", CONV_IMPLS)
+def test_forward_matches_numpy_float64(cfg, B, impl):
+    T, Da, Dc = 8, 2, 6
+    model = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, **cfg)
+    x, t, c = _inputs(B, T, Da, Dc)
+    params = _randomize(_init(model, x, t, c))
+    got = np.asarray(model.apply({"params": params}, x, t, c))
+    want = np_unet(params, x, t, c, cfg)
+    scale = np.abs(want).max()
+    assert scale > 0.1  # a meaningful, non-degenerate output
+    np.testing.assert_allclose(got, want, atol=1e-5 * scale, rtol=1e-5)
+
+
+def test_film_bias_only_matches_numpy():
+    cfg = dict(SMALL, cond_predict_scale=False)
+    model = make_denoiser("unet1d", 2, 6, 8, **cfg)
+    x, t, c = _inputs(3, 8, 2, 6)
+    params = _randomize(_init(model, x, t, c))
+    assert params["mid_0"]["film"]["kernel"].shape == (8 + 6, 16)
+    got = np.asarray(model.apply({"params": params}, x, t, c))
+    want = np_unet(params, x, t, c, cfg)
+    np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max(), rtol=1e-5)
+
+
+def test_conv_impls_agree_on_value_and_gradient():
+    """All conv lowerings are the same function: outputs and parameter gradients agree."""
+    T, Da, Dc, B = 8, 2, 6, 32
+    x, t, c = _inputs(B, T, Da, Dc)
+    params = None
+    results = {}
+    for impl in CONV_IMPLS:
+        model = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, **WIDE)
+        if params is None:
+            params = _randomize(_init(model, x, t, c))
+
+        def loss(p, model=model):
+            return jnp.mean(jnp.square(model.apply({"params": p}, x, t, c) - 0.5))
+
+        results[impl] = jax.value_and_grad(loss)(params)
+    ref_val, ref_grad = results["im2col"]
+    for impl, (val, grad) in results.items():
+        np.testing.assert_allclose(val, ref_val, rtol=1e-5)
+        for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(ref_grad)):
+            np.testing.assert_allclose(a, b, atol=1e-5 * float(np.abs(b).max()) + 1e-8, rtol=1e-4)
+
+
+# ---------------------------------------------------------------- building blocks
+@pytest.mark.parametrize("impl", CONV_IMPLS)
+@pytest.mark.parametrize("B,T,cin,cout,k", [(2, 6, 3, 5, 3), (3, 4, 40, 7, 5), (80, 4, 40, 8, 5), (2, 2, 48, 4, 5),
+                                             (4, 5, 33, 6, 1)])
+def test_conv1d_same_matches_numpy(impl, B, T, cin, cout, k):
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal((B, T, cin)).astype(np.float32)
+    w = rng.standard_normal((k, cin, cout)).astype(np.float32)
+    got = np.asarray(conv1d_same(jnp.asarray(x), jnp.asarray(w), impl=impl))
+    want = np_conv1d({"kernel": w, "bias": np.zeros(cout)}, x.astype(np.float64))
+    np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-5)
+
+
+def test_resample_layers_match_torch_definitions():
+    rng = np.random.default_rng(4)
+    x = rng.standard_normal((2, 6, 5)).astype(np.float32)
+    zero = np.zeros(7)
+    w3 = rng.standard_normal((3, 5, 7)).astype(np.float32)
+    w4 = rng.standard_normal((4, 5, 7)).astype(np.float32)
+    down = np.asarray(downsample_conv(jnp.asarray(x), jnp.asarray(w3)))
+    np.testing.assert_allclose(down, np_downsample({"kernel": w3, "bias": zero}, x.astype(np.float64)), atol=1e-5)
+    up = np.asarray(upsample_polyphase(jnp.asarray(x), jnp.asarray(w4)))
+    assert up.shape == (2, 12, 7)
+    np.testing.assert_allclose(up, np_conv_transpose({"kernel": w4, "bias": zero}, x.astype(np.float64)), atol=1e-5)
+
+
+def test_group_norm_mish_and_embedding_match_numpy():
+    rng = np.random.default_rng(5)
+    x = (3.0 * rng.standard_normal((2, 4, 12)) + 1.0).astype(np.float32)
+    s = rng.standard_normal(12).astype(np.float32)
+    b = rng.standard_normal(12).astype(np.float32)
+    got = np.asarray(group_norm(jnp.asarray(x), 3, jnp.asarray(s), jnp.asarray(b)))
+    np.testing.assert_allclose(got, np_group_norm({"scale": s, "bias": b}, x.astype(np.float64), 3), atol=1e-5)
+    z = np.concatenate([np.linspace(-30, 30, 121), [-1e4, 1e4, 0.0]]).astype(np.float32)
+    np.testing.assert_allclose(np.asarray(mish(jnp.asarray(z))), np_mish(z.astype(np.float64)), atol=1e-5, rtol=1e-6)
+    ts = np.array([0, 1, 17, 99], np.int32)
+    np.testing.assert_allclose(np.asarray(sinusoidal_embedding(jnp.asarray(ts), 16)), np_sinusoidal(ts, 16),
+                               atol=1e-5)
+
+
+# ---------------------------------------------------------------- validation and dtypes
+@pytest.mark.parametrize("horizon,dims", [(10, (8, 16, 32)), (6, (8, 16, 32)), (7, (8, 16))])
+def test_horizon_the_unet_cannot_halve_raises(horizon, dims):
+    with pytest.raises(ValueError, match="horizon"):
+        make_denoiser("unet1d", 2, 4, horizon, down_dims=dims, n_groups=4)
+
+
+def test_apply_with_wrong_horizon_raises():
+    model = make_denoiser("unet1d", 2, 4, 8, diffusion_step_embed_dim=8, down_dims=(8, 16, 32), n_groups=4)
+    x, t, c = _inputs(1, 8, 2, 4)
+    params = _init(model, x, t, c)
+    with pytest.raises(ValueError, match="horizon 6"):
+        model.apply({"params": params}, x[:, :6], t, c)
+
+
+def test_bad_options_raise():
+    with pytest.raises(ValueError, match="unknown unet1d options"):
+        make_denoiser("unet1d", 2, 4, 8, bogus=1)
+    with pytest.raises(ValueError, match="n_groups"):
+        make_denoiser("unet1d", 2, 4, 8, down_dims=(12, 16), n_groups=8)
+    with pytest.raises(ValueError, match="conv_impl"):
+        make_denoiser("unet1d", 2, 4, 8, conv_impl="fft")
+    with pytest.raises(ValueError, match="kernel_size"):
+        make_denoiser("unet1d", 2, 4, 8, kernel_size=4)
+
+
+def test_default_conv_impl_is_a_known_impl():
+    assert UNET_DEFAULTS["conv_impl"] in CONV_IMPLS
+
+
+@pytest.mark.parametrize("impl", ["auto", "im2col"])
+def test_bfloat16_runs_and_is_close_to_float32(impl):
+    T, Da, Dc, B = 8, 2, 6, 32
+    x, t, c = _inputs(B, T, Da, Dc)
+    m32 = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, **WIDE)
+    m16 = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, dtype=jnp.bfloat16, **WIDE)
+    params = _init(m32, x, t, c)
+    y32 = np.asarray(m32.apply({"params": params}, x, t, c))
+    y16 = m16.apply({"params": params}, x, t, c)
+    assert y16.dtype == jnp.float32
+    assert jax.tree.leaves(params)[0].dtype == jnp.float32
+    err = np.abs(np.asarray(y16) - y32).max() / np.abs(y32).max()
+    assert 0 < err < 5e-2  # bf16 is really used (not bit-identical) but close
