@@ -57,6 +57,10 @@ def collect(env_name: str, n_episodes: int, seed: int = 0, expert_name: str = ""
       if not (ok or keep_failures) or len(episodes) >= n_episodes:
         continue
       alive = np.asarray(traj["alive"][:, ep])
+      # A demonstration ends where the task is first solved (as a teleoperator stops there).
+      hit = np.flatnonzero(np.asarray(traj["success"][:, ep]))
+      if len(hit):
+        alive = alive & (np.arange(len(alive)) <= hit[0])
       frames = {f"obs/{k}": np.asarray(v[:, ep][alive]) for k, v in traj["obs"].items()
                 if k != "image"}
       frames["action"] = np.asarray(traj["action"][:, ep][alive])

@@ -129,7 +129,7 @@ def main(argv):
                  num_inference_steps=getattr(policy, "num_inference_steps", None),
                  n_action=policy.chunk.n_action, compile_s=ev.compile_s, run_s=elapsed,
                  device=str(jax.devices()[0].device_kind), seed=_SEED.value)
-  per_episode = {k: np.asarray(v).tolist() for k, v in result.items()}
+  per_episode = {k: np.asarray(v).tolist() for k, v in result.items() if k != "trajectory"}
   with open(os.path.join(out, "eval.json"), "w") as f:
     json.dump({"summary": summary, "episodes": per_episode}, f)
   if _STRIP.value and hasattr(env, "render"):
@@ -141,7 +141,7 @@ def main(argv):
 
 def format_table(rows: list[dict]) -> str:
   """A Markdown table of evaluation summaries (the report every result ends with)."""
-  cols = [("policy", "policy"), ("n_episodes", "episodes"), ("mean_score", "mean max score"),
+  cols = [("policy", "policy"), ("n_episodes", "episodes"), ("mean_score", "mean max score"), ("mean_max_coverage", "mean max coverage"),
           ("success_rate", "success"), ("mean_length", "mean length"),
           ("smoothness", "smoothness"), ("jerk", "jerk"), ("run_s", "eval s"),
           ("compile_s", "compile s")]

@@ -37,8 +37,10 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
     length      control steps until done (or n_steps)
     smoothness  mean squared difference of consecutive actions while alive
     jerk        mean squared third difference of actions while alive
+    max_<name>  episode max of every other env metric (Push-T: max_coverage, max_success)
   and, with record=True, 'trajectory': {'obs': {key: [T, N, ...]}, 'action': [T, N, Da],
-  'alive': [T, N], 'state': [T, N, ...] (env.state_vector of each frame, where the env has it)}
+  'alive': [T, N], 'success': [T, N] (the action of frame t reached success),
+  'state': [T, N, ...] (env.state_vector of each frame, where the env has it)}
   where frame t holds the observation the policy saw and the action it took at step t.
   Call it under `jax.jit` (static: env, policy, n_episodes, n_steps, record).
   """
@@ -54,6 +56,9 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
       env=states, policy=pstate,
       done=jnp.zeros((n_episodes,), bool),
       score=jnp.full((n_episodes,), -jnp.inf, jnp.float32),
+      # Episode maxima of every scalar metric the env reports (e.g. Push-T's max coverage).
+      maxima=jax.tree.map(lambda m: jnp.full((n_episodes,), -jnp.inf, jnp.float32),
+                          states.metrics),
       success=jnp.zeros((n_episodes,), bool),
       length=jnp.zeros((n_episodes,), jnp.int32),
       prev=jnp.stack([zeros, zeros, zeros]),  # a[t-1], a[t-2], a[t-3]
@@ -76,6 +81,8 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
         env=new_env, policy=pstate,
         done=c["done"] | stepped.done,
         score=score,
+        maxima=jax.tree.map(lambda old, m: jnp.where(alive, jnp.maximum(old, m), old),
+                            c["maxima"], stepped.metrics),
         success=c["success"] | (alive & (stepped.metrics["success"] > 0)),
         length=c["length"] + alive.astype(jnp.int32),
         prev=jnp.stack([action, a1, a2]),
@@ -84,7 +91,8 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
     )
     frame = None
     if record:
-      frame = dict(obs=c["env"].obs, action=action, alive=alive)
+      frame = dict(obs=c["env"].obs, action=action, alive=alive,
+                   success=alive & (stepped.metrics["success"] > 0))
       if hasattr(env, "state_vector"):
         frame["state"] = jax.vmap(env.state_vector)(c["env"])
     return out, frame
@@ -94,6 +102,7 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
       score=final["score"], success=final["success"], length=final["length"],
       smoothness=final["sq_diff"] / jnp.maximum(final["n_diff"], 1.0),
       jerk=final["sq_jerk"] / jnp.maximum(final["n_jerk"], 1.0),
+      **{f"max_{k}": v for k, v in final["maxima"].items() if k != score_key},
   )
   if record:
     result["trajectory"] = frames
@@ -109,4 +118,6 @@ def summarize(result: dict[str, Any]) -> dict[str, float]:
       "smoothness": float(jnp.mean(result["smoothness"])),
       "jerk": float(jnp.mean(result["jerk"])),
       "n_episodes": int(result["score"].shape[0]),
+      **{f"mean_{k}": float(jnp.mean(v)) for k, v in result.items()
+         if k.startswith("max_") and k != "max_success"},
   }

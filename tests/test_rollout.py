@@ -1,0 +1,136 @@
+"""The batched rollout and the receding-horizon policy on hand-made envs and action sequences."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.base import State
+
+T_CAP = 12
+
+
+class LineEnv:
+  """x' = x + a[0]; reward = x / 10; success once x >= 5; episode capped at T_CAP steps."""
+
+  episode_length = T_CAP
+  action_size = 1
+  score_metric = "reward"
+
+  def _state(self, x, step):
+    x = jnp.asarray(x, jnp.float32)
+    metrics = {"reward": x / 10.0, "success": (x >= 5.0).astype(jnp.float32), "x": x}
+    return State(pipeline_state=x, obs={"x": x[None]}, reward=x / 10.0, done=step >= T_CAP,
+                 metrics=metrics, info={"step": step})
+
+  def reset(self, rng):
+    del rng
+    return self._state(0.0, jnp.int32(0))
+
+  def reset_to_state(self, vec):
+    return self._state(vec[0], jnp.int32(0))
+
+  def state_vector(self, state):
+    return state.pipeline_state[None]
+
+  def step(self, state, action):
+    return self._state(state.pipeline_state + action[0], state.info["step"] + 1)
+
+
+class TablePolicy:
+  """Plays a fixed [N, T] action table, one column per control step."""
+
+  def __init__(self, table):
+    self.table = jnp.asarray(table, jnp.float32)
+
+  def init(self, env_state):
+    return jnp.zeros((), jnp.int32)
+
+  def act(self, params, t, env_state, key):
+    return t + 1, self.table[:, t, None]
+
+
+def _reference_metrics(table, n_steps):
+  """Per-episode metrics recomputed in float64 numpy from the action table."""
+  out = {k: [] for k in ("score", "success", "length", "smoothness", "jerk", "max_x")}
+  for acts in np.asarray(table, np.float64):
+    x, xs = 0.0, []
+    for t in range(min(n_steps, T_CAP)):
+      x += acts[t]
+      xs.append(x)
+    a = acts[:len(xs)]
+    out["score"].append(max(xs) / 10)
+    out["success"].append(max(xs) >= 5)
+    out["length"].append(len(xs))
+    out["smoothness"].append(np.mean(np.diff(a) ** 2))
+    out["jerk"].append(np.mean((a[3:] - 3 * a[2:-1] + 3 * a[1:-2] - a[:-3]) ** 2))
+    out["max_x"].append(max(xs))
+  return {k: np.asarray(v) for k, v in out.items()}
+
+
+def test_rollout_metrics_match_hand_computed_values():
+  from dpjax import rollout
+  rng = np.random.default_rng(0)
+  table = np.stack([
+      np.ones(20),                               # reaches x = 5 at step 5, then keeps going
+      np.linspace(-1, 1, 20) ** 2,               # smooth, slow
+      rng.uniform(-2, 2, 20),                    # jerky
+      np.r_[np.full(3, 2.0), np.full(17, -1.0)],  # peaks early: score is the max, not the last
+  ])
+  res = jax.jit(lambda: rollout.rollout(LineEnv(), TablePolicy(table), None, jax.random.PRNGKey(0),
+                                        len(table), n_steps=20))()
+  ref = _reference_metrics(table, 20)
+  np.testing.assert_allclose(res["score"], ref["score"], rtol=1e-5, atol=1e-6)
+  np.testing.assert_array_equal(res["success"], ref["success"])
+  np.testing.assert_array_equal(res["length"], ref["length"])  # frozen at the cap (12 < 20)
+  np.testing.assert_allclose(res["smoothness"], ref["smoothness"], rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(res["jerk"], ref["jerk"], rtol=1e-5, atol=1e-6)
+  np.testing.assert_allclose(res["max_x"], ref["max_x"], rtol=1e-6)
+  summary = rollout.summarize(res)
+  assert summary["success_rate"] == np.mean(ref["success"])
+  np.testing.assert_allclose(summary["mean_score"], ref["score"].mean(), rtol=1e-5)
+
+
+def test_recorded_trajectory_is_what_the_policy_saw_and_did():
+  from dpjax import rollout
+  table = np.tile(np.arange(1.0, 21.0), (2, 1))
+  res = jax.jit(lambda: rollout.rollout(LineEnv(), TablePolicy(table), None, jax.random.PRNGKey(0),
+                                        2, n_steps=15, record=True))()
+  traj = res["trajectory"]
+  x_before = np.concatenate([[0.0], np.cumsum(np.arange(1.0, 15.0))])  # obs at frame t
+  x_before[T_CAP:] = x_before[T_CAP]  # finished episodes stay frozen where they ended
+  np.testing.assert_allclose(traj["obs"]["x"][:, 0, 0], x_before[:15])
+  np.testing.assert_allclose(traj["action"][:, 0, 0], np.arange(1.0, 16.0))
+  np.testing.assert_array_equal(traj["alive"][:, 0], np.arange(15) < T_CAP)
+  # success is flagged on the frame whose action first reaches x >= 5: 1+2+3 = 6 at frame 2.
+  assert np.flatnonzero(traj["success"][:, 0])[0] == 2
+
+
+def test_chunk_policy_executes_receding_horizon_from_the_current_observation():
+  """Chunks start at index n_obs - 1 and are replanned every n_action steps (the reference rule)."""
+  from dpjax.data.normalize import Normalizer
+  from dpjax.policy import ChunkConfig, ChunkPolicy
+
+  chunk_cfg = ChunkConfig(obs_keys=("x",), n_obs=2, n_action=3, horizon=8)
+  class Probe(ChunkPolicy):
+    def predict_chunk(self, params, cond, key):
+      # chunk[k] = 100 * (newest observation) + k: identifies both the plan time and the index.
+      newest = cond[:, -1:]
+      return (100.0 * newest + jnp.arange(8.0)[None, :])[..., None]
+
+  ident = Normalizer.fit({"obs": np.zeros((2, 1)), "action": np.zeros((2, 1))},
+                         {"obs": "identity", "action": "identity"})
+  policy = Probe(None, ident, chunk_cfg, action_dim=1)
+  env = LineEnv()
+  res = jax.jit(lambda: rollout_with(env, policy))()
+  actions = np.asarray(res["trajectory"]["action"][:, 0, 0])
+  xs = np.asarray(res["trajectory"]["obs"]["x"][:, 0, 0])
+  for t in range(9):
+    plan_t = (t // 3) * 3
+    k = 1 + t - plan_t   # executed index: n_obs - 1 = 1, then 2, 3
+    np.testing.assert_allclose(actions[t], 100.0 * xs[plan_t] + k, rtol=1e-6)
+
+
+def rollout_with(env, policy):
+  from dpjax import rollout
+  return rollout.rollout(env, policy, None, jax.random.PRNGKey(0), 1, n_steps=9, record=True)
