@@ -15,16 +15,21 @@ import time
 
 from absl import app, flags
 
-_ENV = flags.DEFINE_string("env", "pusht", "registered env name")
-_EXPERT = flags.DEFINE_string("expert", "", "expert name (default: the env's default expert)")
-_EPISODES = flags.DEFINE_integer("episodes", 200, "episodes to keep")
-_BATCH = flags.DEFINE_integer("batch", 100, "episodes per compiled batch")
-_SEED = flags.DEFINE_integer("seed", 0, "seed of the reset states and expert noise")
-_OUT = flags.DEFINE_string("out", None, "output dataset directory")
-_STEPS = flags.DEFINE_integer("steps", 0, "control steps cap per episode (0 = env default)")
-_KEEP_FAILURES = flags.DEFINE_bool("keep_failures", False,
-                                   "keep episodes the expert did not solve (default: drop them)")
-_OVERWRITE = flags.DEFINE_bool("overwrite", False, "replace an existing dataset at --out")
+FLAGS = flags.FLAGS
+
+
+def define_flags():
+  """The CLI flags; defined only when run as a program, so importing this module is free."""
+  flags.DEFINE_string("env", "pusht", "registered env name")
+  flags.DEFINE_string("expert", "", "expert name (default: the env's default expert)")
+  flags.DEFINE_integer("episodes", 200, "episodes to keep")
+  flags.DEFINE_integer("batch", 100, "episodes per compiled batch")
+  flags.DEFINE_integer("seed", 0, "seed of the reset states and expert noise")
+  flags.DEFINE_string("out", None, "output dataset directory")
+  flags.DEFINE_integer("steps", 0, "control steps cap per episode (0 = env default)")
+  flags.DEFINE_bool("keep_failures", False,
+                    "keep episodes the expert did not solve (default: drop them)")
+  flags.DEFINE_bool("overwrite", False, "replace an existing dataset at --out")
 
 
 def collect(env_name: str, n_episodes: int, seed: int = 0, expert_name: str = "",
@@ -92,20 +97,21 @@ def _jsonable(obj):
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  if not _OUT.value:
+  if not FLAGS.out:
     raise app.UsageError("--out is required")
-  if os.path.exists(_OUT.value) and not _OVERWRITE.value:
-    print(f"error: {_OUT.value} exists; pass --overwrite to replace it", file=sys.stderr)
+  if os.path.exists(FLAGS.out) and not FLAGS.overwrite:
+    print(f"error: {FLAGS.out} exists; pass --overwrite to replace it", file=sys.stderr)
     sys.exit(1)
   try:
-    store = collect(_ENV.value, _EPISODES.value, _SEED.value, _EXPERT.value,
-                    min(_BATCH.value, _EPISODES.value), _STEPS.value, _KEEP_FAILURES.value)
+    store = collect(FLAGS.env, FLAGS.episodes, FLAGS.seed, FLAGS.expert,
+                    min(FLAGS.batch, FLAGS.episodes), FLAGS.steps, FLAGS.keep_failures)
   except (ValueError, RuntimeError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(1)
-  store.save(_OUT.value, overwrite=_OVERWRITE.value)
-  print(f"wrote {store.n_episodes} episodes ({store.n_frames} frames) to {_OUT.value}")
+  store.save(FLAGS.out, overwrite=FLAGS.overwrite)
+  print(f"wrote {store.n_episodes} episodes ({store.n_frames} frames) to {FLAGS.out}")
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

@@ -16,17 +16,22 @@ import time
 
 from absl import app, flags
 
-_CKPT = flags.DEFINE_string("checkpoint", None, "run workdir (best/ used if present) or checkpoint dir")
-_ENV = flags.DEFINE_string("env", "", "env to evaluate in (default: the training dataset's env)")
-_EPISODES = flags.DEFINE_integer("episodes", 500, "episodes, all run in one batch")
-_STEPS = flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)")
-_SEED = flags.DEFINE_integer("seed", 100_000, "seed of the evaluation reset states and noise")
-_SAMPLER = flags.DEFINE_enum("sampler", "", ["", "ddim", "ddpm"], "sampler (default: checkpoint's)")
-_STEPS_INF = flags.DEFINE_integer("num_inference_steps", 0, "denoising steps (0 = checkpoint's)")
-_N_ACTION = flags.DEFINE_integer("n_action", 0, "executed actions per replan (0 = checkpoint's)")
-_NO_EMA = flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
-_OUT = flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/eval)")
-_STRIP = flags.DEFINE_integer("strip_episodes", 4, "episodes shown in rollouts.png (0 = none)")
+FLAGS = flags.FLAGS
+
+
+def define_flags():
+  """The CLI flags; defined only when run as a program, so importing this module is free."""
+  flags.DEFINE_string("checkpoint", None, "run workdir (best/ used if present) or checkpoint dir")
+  flags.DEFINE_string("env", "", "env to evaluate in (default: the training dataset's env)")
+  flags.DEFINE_integer("episodes", 500, "episodes, all run in one batch")
+  flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)")
+  flags.DEFINE_integer("seed", 100_000, "seed of the evaluation reset states and noise")
+  flags.DEFINE_enum("sampler", "", ["", "ddim", "ddpm"], "sampler (default: checkpoint's)")
+  flags.DEFINE_integer("num_inference_steps", 0, "denoising steps (0 = checkpoint's)")
+  flags.DEFINE_integer("n_action", 0, "executed actions per replan (0 = checkpoint's)")
+  flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
+  flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/eval)")
+  flags.DEFINE_integer("strip_episodes", 4, "episodes shown in rollouts.png (0 = none)")
 
 
 class Evaluator:
@@ -95,7 +100,7 @@ def rollout_strip(env, policy, params, seed: int, n_episodes: int, n_frames: int
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  if not _CKPT.value:
+  if not FLAGS.checkpoint:
     raise app.UsageError("--checkpoint is required")
   import jax
   import numpy as np
@@ -103,37 +108,37 @@ def main(argv):
   from dpjax import checkpoint, media, policy as policy_lib
   try:
     overrides = {}
-    if _SAMPLER.value:
-      overrides["sampler"] = _SAMPLER.value
-    if _STEPS_INF.value:
-      overrides["num_inference_steps"] = _STEPS_INF.value
-    policy, params, meta = policy_lib.load(_CKPT.value, use_ema=not _NO_EMA.value, **overrides)
-    if _N_ACTION.value:
-      policy = policy_lib.with_n_action(policy, _N_ACTION.value)
-    env_name = _ENV.value or meta.get("dataset_meta", {}).get("env") or meta["config"]["eval_env"]
+    if FLAGS.sampler:
+      overrides["sampler"] = FLAGS.sampler
+    if FLAGS.num_inference_steps:
+      overrides["num_inference_steps"] = FLAGS.num_inference_steps
+    policy, params, meta = policy_lib.load(FLAGS.checkpoint, use_ema=not FLAGS.no_ema, **overrides)
+    if FLAGS.n_action:
+      policy = policy_lib.with_n_action(policy, FLAGS.n_action)
+    env_name = FLAGS.env or meta.get("dataset_meta", {}).get("env") or meta["config"]["eval_env"]
     if not env_name:
       raise ValueError("cannot tell which env to use: pass --env")
     env = envs.make(env_name)
   except (ValueError, checkpoint.CheckpointError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(1)
-  out = _OUT.value or os.path.join(checkpoint.resolve_dir(_CKPT.value), "..", "eval")
+  out = FLAGS.out or os.path.join(checkpoint.resolve_dir(FLAGS.checkpoint), "..", "eval")
   out = os.path.abspath(out)
   os.makedirs(out, exist_ok=True)
-  ev = Evaluator(env, policy, _EPISODES.value, _STEPS.value or None, _SEED.value)
+  ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed)
   result, elapsed = ev.run_full(params)
   from dpjax import rollout as rollout_lib
   summary = rollout_lib.summarize(result)
-  summary.update(env=env_name, checkpoint=os.path.abspath(_CKPT.value),
+  summary.update(env=env_name, checkpoint=os.path.abspath(FLAGS.checkpoint),
                  policy=policy.kind, sampler=getattr(policy, "sampler", None),
                  num_inference_steps=getattr(policy, "num_inference_steps", None),
                  n_action=policy.chunk.n_action, compile_s=ev.compile_s, run_s=elapsed,
-                 device=str(jax.devices()[0].device_kind), seed=_SEED.value)
+                 device=str(jax.devices()[0].device_kind), seed=FLAGS.seed)
   per_episode = {k: np.asarray(v).tolist() for k, v in result.items() if k != "trajectory"}
   with open(os.path.join(out, "eval.json"), "w") as f:
     json.dump({"summary": summary, "episodes": per_episode}, f)
-  if _STRIP.value and hasattr(env, "render"):
-    img = rollout_strip(env, policy, params, _SEED.value, _STRIP.value, n_steps=_STEPS.value or None)
+  if FLAGS.strip_episodes and hasattr(env, "render"):
+    img = rollout_strip(env, policy, params, FLAGS.seed, FLAGS.strip_episodes, n_steps=FLAGS.steps or None)
     media.write_png(os.path.join(out, "rollouts.png"), img)
   print(format_table([summary]))
   print(f"wrote {out}/eval.json")
@@ -157,4 +162,5 @@ def format_table(rows: list[dict]) -> str:
 
 
 if __name__ == "__main__":
+  define_flags()
   app.run(main)

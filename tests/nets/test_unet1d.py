@@ -32,7 +32,11 @@ def _inputs(B, T, Da, Dc, seed=0):
 
 
 def _init(model, x, t, c, seed=0):
-    return model.init(jax.random.key(seed), jnp.asarray(x), jnp.asarray(t), jnp.asarray(c))["params"]
+    return jax.jit(model.init)(jax.random.key(seed), jnp.asarray(x), jnp.asarray(t), jnp.asarray(c))["params"]
+
+
+def _apply(model, params, x, t, c):
+    return jax.jit(model.apply)({"params": params}, x, t, c)
 
 
 # ---------------------------------------------------------------- numpy float64 reference
@@ -218,19 +222,19 @@ def test_output_shapes(dims, k, groups, T):
                           n_groups=groups)
     x, t, c = _inputs(2, T, 3, 5)
     params = _init(model, x, t, c)
-    y = model.apply({"params": params}, x, t, c)
+    y = _apply(model, params, x, t, c)
     assert y.shape == (2, T, 3) and y.dtype == jnp.float32
     assert np.all(np.isfinite(np.asarray(y)))
 
 
 @pytest.mark.parametrize("cfg,B", [(SMALL, 3), (WIDE, 32)])
-@pytest.mark.parametrize("impl", CONV_IMPLS)
-def test_forward_matches_numpy_float64(cfg, B, impl):
+def test_forward_matches_numpy_float64(cfg, B):
+    """The default impl; the other impls are checked against it below."""
     T, Da, Dc = 8, 2, 6
-    model = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, **cfg)
+    model = make_denoiser("unet1d", Da, Dc, T, **cfg)
     x, t, c = _inputs(B, T, Da, Dc)
     params = _randomize(_init(model, x, t, c))
-    got = np.asarray(model.apply({"params": params}, x, t, c))
+    got = np.asarray(_apply(model, params, x, t, c))
     want = np_unet(params, x, t, c, cfg)
     scale = np.abs(want).max()
     assert scale > 0.1  # a meaningful, non-degenerate output
@@ -243,7 +247,7 @@ def test_film_bias_only_matches_numpy():
     x, t, c = _inputs(3, 8, 2, 6)
     params = _randomize(_init(model, x, t, c))
     assert params["mid_0"]["film"]["kernel"].shape == (8 + 6, 16)
-    got = np.asarray(model.apply({"params": params}, x, t, c))
+    got = np.asarray(_apply(model, params, x, t, c))
     want = np_unet(params, x, t, c, cfg)
     np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max(), rtol=1e-5)
 
@@ -262,7 +266,7 @@ def test_conv_impls_agree_on_value_and_gradient():
         def loss(p, model=model):
             return jnp.mean(jnp.square(model.apply({"params": p}, x, t, c) - 0.5))
 
-        results[impl] = jax.value_and_grad(loss)(params)
+        results[impl] = jax.jit(jax.value_and_grad(loss))(params)
     ref_val, ref_grad = results["im2col"]
     for impl, (val, grad) in results.items():
         np.testing.assert_allclose(val, ref_val, rtol=1e-5)
@@ -278,7 +282,7 @@ def test_conv1d_same_matches_numpy(impl, B, T, cin, cout, k):
     rng = np.random.default_rng(3)
     x = rng.standard_normal((B, T, cin)).astype(np.float32)
     w = rng.standard_normal((k, cin, cout)).astype(np.float32)
-    got = np.asarray(conv1d_same(jnp.asarray(x), jnp.asarray(w), impl=impl))
+    got = np.asarray(jax.jit(conv1d_same, static_argnums=(2, 3))(jnp.asarray(x), jnp.asarray(w), None, impl))
     want = np_conv1d({"kernel": w, "bias": np.zeros(cout)}, x.astype(np.float64))
     np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-5)
 
@@ -322,7 +326,7 @@ def test_apply_with_wrong_horizon_raises():
     x, t, c = _inputs(1, 8, 2, 4)
     params = _init(model, x, t, c)
     with pytest.raises(ValueError, match="horizon 6"):
-        model.apply({"params": params}, x[:, :6], t, c)
+        _apply(model, params, x[:, :6], t, c)
 
 
 def test_bad_options_raise():
@@ -347,8 +351,8 @@ def test_bfloat16_runs_and_is_close_to_float32(impl):
     m32 = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, **WIDE)
     m16 = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, dtype=jnp.bfloat16, **WIDE)
     params = _init(m32, x, t, c)
-    y32 = np.asarray(m32.apply({"params": params}, x, t, c))
-    y16 = m16.apply({"params": params}, x, t, c)
+    y32 = np.asarray(_apply(m32, params, x, t, c))
+    y16 = _apply(m16, params, x, t, c)
     assert y16.dtype == jnp.float32
     assert jax.tree.leaves(params)[0].dtype == jnp.float32
     err = np.abs(np.asarray(y16) - y32).max() / np.abs(y32).max()
