@@ -29,6 +29,7 @@ _ENV_BATCHES = flags.DEFINE_list("batches", ["1024", "8192"], "env batch sizes")
 _ENV_STEPS = flags.DEFINE_integer("env_steps", 100, "control steps per env-benchmark call")
 _EPISODES = flags.DEFINE_integer("episodes", 500, "episodes for the eval benchmark")
 _DOWN = flags.DEFINE_list("down_dims", ["256", "512", "1024"], "U-Net down dims")
+_CONV = flags.DEFINE_list("conv_impls", [""], "U-Net conv lowerings to time (\"\" = default)")
 _JSON = flags.DEFINE_string("json", "", "also write the rows as JSON here")
 
 
@@ -41,10 +42,11 @@ def _median_time(fn, iters):
   return statistics.median(times), times
 
 
-def reference_config(dtype="float32", down_dims=(256, 512, 1024), batch=256):
+def reference_config(dtype="float32", down_dims=(256, 512, 1024), batch=256, conv_impl=""):
   from dpjax.config import TrainConfig
   return TrainConfig(obs_keys=("keypoints",), n_obs=2, n_action=8, horizon=16,
-                     down_dims=tuple(down_dims), dtype=dtype, batch_size=batch, num_steps=10_000)
+                     down_dims=tuple(down_dims), dtype=dtype, batch_size=batch, num_steps=10_000,
+                     conv_impl=conv_impl)
 
 
 def _policy(cfg, obs_dim=20, action_dim=2):
@@ -58,12 +60,12 @@ def _policy(cfg, obs_dim=20, action_dim=2):
   return policy_lib.make_policy(cfg, norm, obs_dim, action_dim)
 
 
-def bench_train(dtype, iters, batch, down_dims):
+def bench_train(dtype, iters, batch, down_dims, conv_impl=""):
   import jax
   import jax.numpy as jnp
   import numpy as np
   from dpjax import optim, state as state_lib, step as step_lib
-  cfg = reference_config(dtype, down_dims, batch)
+  cfg = reference_config(dtype, down_dims, batch, conv_impl)
   policy = _policy(cfg)
   opt_cfg, ema_cfg = state_lib.optim_configs(cfg)
   tx = optim.make_optimizer(opt_cfg)
@@ -91,15 +93,14 @@ def bench_train(dtype, iters, batch, down_dims):
   once()
   once()
   med, _ = _median_time(once, iters)
-  return dict(bench="train_step", dtype=dtype, batch=batch, n_params=int(n_params),
+  return dict(bench="train_step", dtype=dtype, conv=conv_impl or "default", batch=batch, n_params=int(n_params),
               ms_per_step=med * 1e3, samples_per_s=batch / med, compile_s=compile_s,
               device=jax.devices()[0].device_kind)
 
 
-def bench_ddim(dtype, iters, batch, down_dims):
+def bench_ddim(dtype, iters, batch, down_dims, conv_impl=""):
   import jax
-  import jax.numpy as jnp
-  cfg = reference_config(dtype, down_dims)
+  cfg = reference_config(dtype, down_dims, conv_impl=conv_impl)
   policy = _policy(cfg)
   params = jax.jit(lambda: policy.init_params(jax.random.PRNGKey(0), 20))()
   cond = jax.random.normal(jax.random.PRNGKey(1), (batch, 40))
@@ -116,7 +117,8 @@ def bench_ddim(dtype, iters, batch, down_dims):
 
   once()
   med, _ = _median_time(once, iters)
-  return dict(bench=f"ddim{policy.num_inference_steps}_chunk", dtype=dtype, batch=batch,
+  return dict(bench=f"ddim{policy.num_inference_steps}_chunk", dtype=dtype,
+              conv=conv_impl or "default", batch=batch,
               ms_per_chunk=med * 1e3, compile_s=compile_s, device=jax.devices()[0].device_kind)
 
 
@@ -183,10 +185,11 @@ def main(argv):
   rows = []
   for what in _WHAT.value:
     if what == "train":
-      rows += [bench_train(d, _ITERS.value, _BATCH.value, down) for d in _DTYPES.value]
+      rows += [bench_train(d, _ITERS.value, _BATCH.value, down, c) for d in _DTYPES.value
+               for c in _CONV.value]
     elif what == "ddim":
-      rows += [bench_ddim(d, _ITERS.value, int(b), down) for d in _DTYPES.value
-               for b in _DDIM_BATCHES.value]
+      rows += [bench_ddim(d, _ITERS.value, int(b), down, c) for d in _DTYPES.value
+               for b in _DDIM_BATCHES.value for c in _CONV.value]
     elif what == "env":
       rows += [bench_env(_ENV.value, int(b), _ENV_STEPS.value, _ITERS.value)
                for b in _ENV_BATCHES.value]

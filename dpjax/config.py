@@ -39,6 +39,7 @@ class TrainConfig:
   p_drop_emb: float = 0.0           # transformer embedding dropout
   p_drop_attn: float = 0.3          # transformer attention dropout
   dtype: str = "float32"            # compute dtype: "float32" | "bfloat16" (params stay fp32)
+  conv_impl: str = ""               # U-Net conv lowering ("" = the measured default; see nets)
   # --- diffusion -----------------------------------------------------------------------------
   beta_schedule: str = "squaredcos_cap_v2"  # "linear" | "scaled_linear" | "squaredcos_cap_v2"
   num_train_timesteps: int = 100    # DDPM training steps (reference 100)
@@ -103,7 +104,7 @@ class TrainConfig:
 RUNTIME_KEYS = frozenset({
     "workdir", "dataset", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
-    "num_inference_steps", "eta", "num_devices", "coordinator_address", "num_processes", "process_id",
+    "num_inference_steps", "eta", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",
 })
 
 CHOICES = {

@@ -197,6 +197,8 @@ def make_policy(cfg, normalizer: Normalizer, obs_dim: int, action_dim: int) -> C
     net_kw = dict(down_dims=tuple(cfg.down_dims), kernel_size=cfg.kernel_size,
                   n_groups=cfg.n_groups, diffusion_step_embed_dim=cfg.step_embed_dim,
                   cond_predict_scale=cfg.cond_predict_scale, dtype=dtype)
+    if cfg.conv_impl:
+      net_kw["conv_impl"] = cfg.conv_impl
   else:
     net_kw = dict(n_layer=cfg.n_layer, n_head=cfg.n_head, n_emb=cfg.n_emb,
                   causal_attn=cfg.causal_attn, p_drop_emb=cfg.p_drop_emb,

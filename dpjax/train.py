@@ -190,10 +190,11 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     done = step + 1
     at_log = done % cfg.log_every == 0 or done == cfg.num_steps
     preempted = stop_at is not None and done >= stop_at
-    at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted
     at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
     at_eval = evaluator is not None and ((cfg.eval_every and done % cfg.eval_every == 0)
                                          or done == cfg.num_steps)
+    # Every evaluated step is also checkpointed, so the best checkpoint is the best evaluated one.
+    at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted or at_eval
     if not (at_log or at_ckpt or at_val or at_eval):
       continue
     # Losses are read back only here, so the device never waits on the host between steps.
@@ -226,7 +227,11 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
       if not bool(all_finite(state.params)):
         raise TrainingError(f"parameters became non-finite by step {done}; stopping (the last "
                             f"good checkpoint is step {last_good} in {cfg.workdir}/checkpoints)")
-      metric = record.get("eval_mean_score", -record["val_loss"] if "val_loss" in record else None)
+      # Best by the env evaluation when there is one, else by held-out denoising loss.
+      if evaluator is not None:
+        metric = record.get("eval_mean_score")
+      else:
+        metric = -record["val_loss"] if "val_loss" in record else None
       ckpt.save(done, state, dict(meta, step=done, metrics=record), best_metric=metric)
       last_good = done
       if metric is not None and (best is None or metric > best):

@@ -84,9 +84,10 @@ class PushTExpertConfig:
   rho: float = 55.0
   # Pre-contact gap between the agent disk and the face (px).
   gap: float = 6.0
-  # Candidate choice: travel cost per px to the pre-contact point, bonus of the current one.
-  travel_cost: float = 0.15
-  stick_bonus: float = 5.0
+  # Candidate choice (scores are cosines between the error and a push's motion): travel cost
+  # per px to the pre-contact point, and bonus of the candidate in use.
+  travel_cost: float = 0.002
+  stick_bonus: float = 0.1
   # Push depth: gain on the error-minimising depth and its cap (px beyond contact).
   push_gain: float = 0.6
   push_max: float = 10.0
@@ -182,7 +183,7 @@ class PushTExpert:
     g = jnp.concatenate([nw, (c.rho * lever / inertia)[:, None]], -1) / den[:, None]
     gnorm = jnp.linalg.norm(g, axis=-1)
     gain = g @ err                                                  # [K]
-    proj = gain / gnorm
+    proj = gain / (gnorm * jnp.maximum(jnp.linalg.norm(err), 1e-6))
     pre = cw - nw * (_R + c.gap)
     feasible = jnp.all((pre >= 1.0) & (pre <= geometry.WORKSPACE - 1.0), axis=-1)
     travel = jnp.linalg.norm(pre - agent, axis=-1)
