@@ -47,6 +47,7 @@ def collect(env_name: str, n_episodes: int, seed: int = 0, expert_name: str = ""
   n_steps = int(n_steps or env.episode_length)
   run = jax.jit(lambda key: rollout_lib.rollout(env, expert, None, key, batch, n_steps, record=True))
   episodes, successes, scores, attempted = [], [], [], 0
+  labels: dict[str, list] = {}  # per-episode strategy labels, where the expert reports them
   t0 = time.time()
   chunk = 0
   max_attempts = n_episodes * 5
@@ -54,6 +55,8 @@ def collect(env_name: str, n_episodes: int, seed: int = 0, expert_name: str = ""
     res = jax.device_get(run(jax.random.fold_in(jax.random.PRNGKey(seed), chunk)))
     chunk += 1
     traj = res["trajectory"]
+    ep_labels = (expert.episode_labels(res["final_policy_state"])
+                 if hasattr(expert, "episode_labels") else {})
     for ep in range(batch):
       attempted += 1
       ok = bool(res["success"][ep])
@@ -72,6 +75,8 @@ def collect(env_name: str, n_episodes: int, seed: int = 0, expert_name: str = ""
       if "state" in traj:
         frames["state"] = np.asarray(traj["state"][:, ep][alive])
       episodes.append(frames)
+      for k, v in ep_labels.items():
+        labels.setdefault(k, []).append(np.asarray(v[ep]).item())
     log(f"collected {len(episodes)}/{n_episodes} episodes ({attempted} attempted, expert success "
         f"{np.mean(successes):.1%}, {time.time() - t0:.1f}s)")
   if len(episodes) < n_episodes:
@@ -81,7 +86,7 @@ def collect(env_name: str, n_episodes: int, seed: int = 0, expert_name: str = ""
   meta = dict(env=env_name, env_config=_jsonable(getattr(env, "config", {})),
               expert=getattr(expert, "name", expert_name or "default"),
               expert_config=_jsonable(getattr(expert, "config", {})), seed=seed,
-              fps=1.0 / env.control_dt, max_steps=n_steps, per_episode={"success": kept_success},
+              fps=1.0 / env.control_dt, max_steps=n_steps, per_episode={"success": kept_success, **labels},
               attempted=attempted, expert_success_rate=float(np.mean(successes)),
               expert_mean_score=float(np.mean(scores)), collect_seconds=time.time() - t0)
   return data_lib.EpisodeStore.from_episodes(episodes, meta)

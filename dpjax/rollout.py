@@ -106,6 +106,7 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
   )
   if record:
     result["trajectory"] = frames
+    result["final_policy_state"] = final["policy"]
   return result
 
 

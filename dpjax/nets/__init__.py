@@ -25,7 +25,7 @@ UNET_DEFAULTS = dict(
     n_groups=8,
     cond_predict_scale=True,
     dtype=None,
-    conv_impl="im2col",
+    conv_impl="auto",
 )
 TRANSFORMER_DEFAULTS = dict(
     n_layer=8,

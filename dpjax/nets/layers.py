@@ -5,9 +5,10 @@ kernels are stored as ``[k, Cin, Cout]`` with PyTorch's tap order, so a
 reference ``torch.nn.Conv1d`` weight ``w[o, c, j]`` maps to ``kernel[j, c, o]``
 and a ``torch.nn.ConvTranspose1d`` weight ``w[c, o, j]`` maps to
 ``kernel[j, c, o]``. The *compute* form is chosen for speed, not for
-resemblance: XLA:CPU is slow on strided/transposed convolutions, so every
-convolution is lowered to shifted copies plus one ``dot_general``, which is
-also a good shape for GPU matmul units.
+resemblance (numbers in :mod:`dpjax.nets.profile_cpu`): XLA:CPU is very slow
+on transposed convolutions and on ``lax.conv`` when the kernel is longer than
+the input (the U-Net's deepest level), so the resampling convs are always
+matmuls and the stride-1 convs pick a lowering per shape (``conv_impl``).
 """
 
 from __future__ import annotations
@@ -26,8 +27,8 @@ Array = jax.Array
 CONV_IMPLS = ("auto", "im2col", "taps", "xla")
 # Below this input width a per-tap matmul is too thin to be efficient; "taps" uses im2col.
 TAPS_MIN_CHANNELS = 32
-# "auto" uses "taps" from this many rows (batch * length) on, else "im2col": with few
-# rows a conv streams its weights once and one matmul does that best.
+# "auto" (see _auto_impl) uses im2col below this many rows (batch * length): with few
+# rows a conv just streams its weights once, which one matmul does best.
 AUTO_TAPS_MIN_ROWS = 256
 
 
@@ -115,18 +116,26 @@ def _shift(x: Array, offset: int) -> Array:
     return jnp.pad(x[:, :offset], pad)
 
 
-def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: str = "im2col") -> Array:
+def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: str = "auto") -> Array:
     """Stride-1 Conv1d with zero padding ``k // 2`` (PyTorch ``padding=k//2``).
 
-    ``out[t] = sum_j x[t + j - k//2] @ kernel[j]``.
+    ``out[t] = sum_j x[t + j - k//2] @ kernel[j]``. The lowerings compute the
+    same function (float32 results agree to ~1e-6 relative):
+
+    * ``'im2col'``: stack the k shifted copies along channels, one matmul with
+      ``K = k * Cin`` (multiplies the zero padding too);
+    * ``'taps'``: one matmul per tap over only the rows it reaches (no padding
+      multiplied; inputs narrower than ``TAPS_MIN_CHANNELS`` use im2col);
+    * ``'xla'``: ``lax.conv_general_dilated`` (NWC/WIO);
+    * ``'auto'`` (the default): per shape, the fastest on XLA:CPU, see
+      :func:`_auto_impl`.
 
     Args:
       x: ``[B, T, Cin]``.
       kernel: ``[k, Cin, Cout]`` with odd ``k``.
       dtype: matmul input dtype (accumulation is float32); default: promote
         ``x`` and ``kernel``.
-      impl: ``'im2col'`` (stack the k shifted copies along channels, one
-        matmul with ``K = k * Cin``) or ``'xla'`` (``lax.conv_general_dilated``).
+      impl: one of ``CONV_IMPLS``.
 
     Returns:
       float32 ``[B, T, Cout]``.
@@ -141,7 +150,7 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
     dtype = _compute_dtype(dtype, x, kernel)
     p = k // 2
     if impl == "auto":
-        impl = "taps" if x.shape[0] * x.shape[1] >= AUTO_TAPS_MIN_ROWS else "im2col"
+        impl = _auto_impl(x.shape[0], x.shape[1], cin, k)
     if impl == "taps" and cin < TAPS_MIN_CHANNELS:
         impl = "im2col"
     if impl == "xla":
@@ -162,6 +171,24 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
     return _matmul(cols, kernel.reshape(k * cin, cout), dtype)
 
 
+def _auto_impl(batch: int, length: int, cin: int, k: int) -> str:
+    """The fastest lowering on XLA:CPU for one conv shape (measured, see profile_cpu).
+
+    * few rows (``batch * length < AUTO_TAPS_MIN_ROWS``, e.g. sampling at
+      batch 1), thin inputs (the action channels) or ``k == 1``: im2col, one
+      matmul that streams the weights once;
+    * ``length >= k``: ``lax.conv``, the fastest there (forward and both
+      gradients);
+    * ``length < k`` (the U-Net's deepest level, ``T = 4, k = 5``): per-tap
+      matmuls. ``lax.conv`` is pathological there (seconds instead of
+      milliseconds for the forward and the input gradient) and im2col spends
+      30% of its work on the zero padding.
+    """
+    if k == 1 or cin < TAPS_MIN_CHANNELS or batch * length < AUTO_TAPS_MIN_ROWS:
+        return "im2col"
+    return "xla" if length >= k else "taps"
+
+
 def _conv_taps(x: Array, kernel: Array, dtype: Dtype) -> Array:
     """Stride-1 'same' conv as one matmul per tap on the rows the tap reaches.
 
@@ -173,6 +200,9 @@ def _conv_taps(x: Array, kernel: Array, dtype: Dtype) -> Array:
     k = kernel.shape[0]
     T = x.shape[1]
     p = k // 2
+    # split (not k slices): its transpose concatenates the per-tap weight
+    # gradients instead of zero-padding each one to the full kernel and adding.
+    taps = jnp.split(kernel, k, axis=0)
     out = None
     for j in range(k):
         o = j - p
@@ -180,7 +210,7 @@ def _conv_taps(x: Array, kernel: Array, dtype: Dtype) -> Array:
         if n <= 0:
             continue
         src = x[:, max(o, 0):max(o, 0) + n]
-        y = _matmul(src, kernel[j], dtype)
+        y = _matmul(src, taps[j][0], dtype)
         lo = max(-o, 0)
         if n < T:
             y = jnp.pad(y, ((0, 0), (lo, T - n - lo), (0, 0)))
@@ -293,7 +323,7 @@ class Conv1d(nn.Module):
     kernel_size: int
     dtype: Optional[Dtype] = None
     param_dtype: Dtype = jnp.float32
-    impl: str = "im2col"
+    impl: str = "auto"
 
     @nn.compact
     def __call__(self, x: Array) -> Array:

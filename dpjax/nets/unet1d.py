@@ -2,8 +2,9 @@
 
 Layer for layer the reference network, so parameter counts and semantics
 match (the Push-T config has 65,783,298 parameters), but computed
-channels-last with every convolution written as shifted copies plus one
-matmul (see :mod:`dpjax.nets.layers` for why).
+channels-last, with the resampling convolutions written as matmuls and the
+stride-1 convolutions lowered per shape (``conv_impl``; see
+:mod:`dpjax.nets.layers` and :mod:`dpjax.nets.profile_cpu` for why).
 
 Top-level parameter names (``i`` is the level)::
 
@@ -45,7 +46,7 @@ class Conv1dBlock(nn.Module):
     kernel_size: int
     n_groups: int = 8
     dtype: Optional[Dtype] = None
-    conv_impl: str = "im2col"
+    conv_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x):
@@ -67,7 +68,7 @@ class ConditionalResidualBlock1D(nn.Module):
     n_groups: int = 8
     cond_predict_scale: bool = False
     dtype: Optional[Dtype] = None
-    conv_impl: str = "im2col"
+    conv_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x, cond):
@@ -95,7 +96,7 @@ def check_unet_args(
     kernel_size: int,
     n_groups: int,
     diffusion_step_embed_dim: int,
-    conv_impl: str = "im2col",
+    conv_impl: str = "auto",
 ) -> None:
     """Raise ValueError for a U-Net config that cannot run (or not as the reference)."""
     if len(down_dims) < 1:
@@ -134,7 +135,9 @@ class ConditionalUnet1D(nn.Module):
       cond_predict_scale: FiLM predicts scale and bias (True) or bias only.
       dtype: matmul compute dtype (e.g. ``jnp.bfloat16``); params stay float32,
         norms and accumulation are float32, the output is float32.
-      conv_impl: ``'im2col'`` (default) or ``'xla'`` for the stride-1 convs.
+      conv_impl: lowering of the stride-1 convs, one of ``CONV_IMPLS``:
+        ``'auto'`` (default: fastest per shape on XLA:CPU), ``'im2col'``,
+        ``'taps'`` or ``'xla'``; all compute the same function.
     """
 
     input_dim: int
@@ -145,7 +148,7 @@ class ConditionalUnet1D(nn.Module):
     n_groups: int = 8
     cond_predict_scale: bool = False
     dtype: Optional[Dtype] = None
-    conv_impl: str = "im2col"
+    conv_impl: str = "auto"
 
     @nn.compact
     def __call__(self, x, t, global_cond=None, train: bool = False):

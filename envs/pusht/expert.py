@@ -13,14 +13,15 @@ step the expert re-plans from the current pose (closed loop):
 
 1. Error ``e = (goal_cog - cog, rho * angle_error)`` (``rho`` px per radian weighs rotation).
 2. Among ~40 candidate push points on the T's outline (faces reachable by the agent disk), pick
-   the one whose motion direction removes the most error (projection of ``e`` on it), minus a
-   travel cost to its pre-contact point, plus a bonus for the candidate already in use
+   the one whose motion direction is best aligned with ``e`` (cosine), minus a travel cost to
+   its pre-contact point, plus a bonus for the candidate already in use
    (hysteresis: a push goes on until another one is clearly better).
 3. If the agent sits on the push line behind the contact, push: target the contact point plus
    the error-minimising depth (clipped). Otherwise move to the pre-contact point, straight if
    the segment keeps clear of the block, else around the block on a circle of safe radius.
-4. The target moves like a teleoperator's hand: low-passed and limited to ``max_step`` px per
-   control step, starting from the agent's position.
+4. The target moves like a teleoperator's hand: low-passed, at most ``max_step`` px per control
+   step, and its per-step motion changes by at most ``max_accel`` px (so it starts from rest at
+   the agent's position and never jumps).
 Once coverage exceeds ``hold_coverage`` the expert backs off and holds still.
 
 Multimodality. Each episode draws, from the rng of its first ``act``, two binary strategies:
@@ -31,7 +32,11 @@ the agent has to go around the block, it goes counter-clockwise / clockwise unle
 than ``pi + side_slack`` of arc. Both are stored in ``pstate`` ('spin', 'side') for recording.
 The draw happens on the first ``act`` (not in ``init``) because ``init`` gets no rng and
 ``reset_to_state`` episodes share one env rng; rollouts with different rngs thus take different
-strategies from the same reset state.
+strategies from the same reset state. ``episode_strategies`` reads both choices back off
+recorded state frames (behaviour, not labels), e.g. to measure their shares.
+
+Measured (JAX CPU, default config): 1024 of 1024 random resets solved (coverage > 0.95) within
+300 steps, first success after 144 steps on average (p90 199); see tests/envs/test_pusht_expert.py.
 """
 from __future__ import annotations
 
@@ -79,9 +84,11 @@ N_CAND = CAND_POINTS.shape[0]
 class PushTExpertConfig:
   # Largest change of the commanded target per control step (px) and low-pass factor.
   max_step: float = 15.0
-  smooth: float = 0.6
-  # Weight of the angle error in px per radian (about the block's radius of gyration).
-  rho: float = 55.0
+  smooth: float = 0.8
+  # Largest change of the target's per-step motion (px per step, per step).
+  max_accel: float = 6.0
+  # Weight of the angle error in px per radian (the block's radius of gyration is 55 px).
+  rho: float = 70.0
   # Pre-contact gap between the agent disk and the face (px).
   gap: float = 6.0
   # Candidate choice (scores are cosines between the error and a push's motion): travel cost
@@ -89,13 +96,15 @@ class PushTExpertConfig:
   travel_cost: float = 0.002
   stick_bonus: float = 0.1
   # Push depth: gain on the error-minimising depth and its cap (px beyond contact).
-  push_gain: float = 0.6
-  push_max: float = 10.0
+  push_gain: float = 1.0
+  push_max: float = 25.0
   # Alignment tolerance (px) on the push line before pushing.
-  align_tol: float = 3.0
+  align_tol: float = 5.0
   # Orbit radius around the centre of gravity when the block is in the way, and clearance.
-  orbit_radius: float = 100.0
+  orbit_radius: float = 95.0
   clearance: float = 3.0
+  # Targets keep this far inside the board (so the final clip to the board rarely acts).
+  board_pad: float = 8.0
   # Strategy windows (radians): see the module docstring.
   spin_shift: float = float(np.pi / 4)
   side_slack: float = float(np.pi / 3)
@@ -127,6 +136,11 @@ def _block_sdf(pose, pts):
   return jnp.min(out + ins, axis=-1)
 
 
+def _clip_norm(v, max_norm):
+  n = jnp.linalg.norm(v)
+  return v * jnp.minimum(1.0, max_norm / jnp.maximum(n, 1e-6))
+
+
 def _wrap(a, center=0.0):
   """Angle wrapped to (center - pi, center + pi]."""
   return center - jnp.mod(center - a + jnp.pi, 2 * jnp.pi) + jnp.pi
@@ -145,8 +159,11 @@ class PushTExpert:
     pos = env_state.pipeline_state.agent_pos
     b = pos.shape[0]
     zi = jnp.zeros((b,), jnp.int32)
-    return dict(t=zi, target=pos.astype(jnp.float32), cand=zi - 1, orbit=zi, spin=zi + 1,
-                side=zi + 1)
+    # t: steps taken; target, vel: last commanded target and its last motion; cand: candidate
+    # in use (-1: none); orbit: direction while going around the block (0: not); spin, side:
+    # the episode's strategies (placeholders until the first act draws them).
+    return dict(t=zi, target=pos.astype(jnp.float32), vel=jnp.zeros_like(pos), cand=zi - 1,
+                orbit=zi, spin=zi + 1, side=zi + 1)
 
   def act(self, params, pstate, env_state, rng):
     del params
@@ -156,6 +173,10 @@ class PushTExpert:
     pstate, action = jax.vmap(self._act_one)(pstate, phys.agent_pos, phys.block_pose,
                                              env_state.metrics["coverage"], keys)
     return pstate, action
+
+  def episode_labels(self, pstate):
+    """Per-episode strategy labels that dpjax.collect stores in the dataset's meta."""
+    return {"spin": pstate["spin"], "side": pstate["side"]}
 
   # ---- one episode -----------------------------------------------------------------------
   def _act_one(self, ps, agent, pose, coverage, key):
@@ -185,7 +206,7 @@ class PushTExpert:
     gain = g @ err                                                  # [K]
     proj = gain / (gnorm * jnp.maximum(jnp.linalg.norm(err), 1e-6))
     pre = cw - nw * (_R + c.gap)
-    feasible = jnp.all((pre >= 1.0) & (pre <= geometry.WORKSPACE - 1.0), axis=-1)
+    feasible = jnp.all((pre >= c.board_pad) & (pre <= geometry.WORKSPACE - c.board_pad), axis=-1)
     travel = jnp.linalg.norm(pre - agent, axis=-1)
     score = proj - c.travel_cost * travel
     score = score + jnp.where(jnp.arange(N_CAND) == ps["cand"], c.stick_bonus, 0.0)
@@ -231,17 +252,46 @@ class PushTExpert:
     away = rel_a / jnp.maximum(jnp.linalg.norm(rel_a), 1e-6)
     hold_target = jnp.where(sdf_agent < _R + 10.0, agent + 10.0 * away, ps["target"])
     desired = jnp.where(hold, hold_target, desired)
+    desired = jnp.clip(desired, c.board_pad, geometry.WORKSPACE - c.board_pad)
 
     # Teleoperator-like target motion: low-pass and rate limit.
-    delta = c.smooth * (desired - ps["target"])
-    dn = jnp.linalg.norm(delta)
-    delta = delta * jnp.minimum(1.0, c.max_step / jnp.maximum(dn, 1e-6))
-    target = jnp.clip(ps["target"] + delta, 0.0, geometry.WORKSPACE)
+    vel = _clip_norm(c.smooth * (desired - ps["target"]), c.max_step)
+    vel = _clip_norm(ps["vel"] + _clip_norm(vel - ps["vel"], c.max_accel), c.max_step)
+    target = jnp.clip(ps["target"] + vel, 0.0, geometry.WORKSPACE)
+    vel = target - ps["target"]
 
-    new = dict(t=ps["t"] + 1, target=target, cand=cand.astype(jnp.int32),
+    new = dict(t=ps["t"] + 1, target=target, vel=vel, cand=cand.astype(jnp.int32),
                orbit=odir.astype(jnp.int32), spin=spin.astype(jnp.int32),
                side=side.astype(jnp.int32))
     return new, target
+
+
+def episode_strategies(states, min_rotation: float = np.pi / 18, min_sweep: float = np.pi / 6):
+  """Strategy labels read off recorded episodes' behaviour (host-side numpy).
+
+  Args:
+    states: [T, N, 5] state vectors per frame (``rollout(..., record=True)['trajectory']
+      ['state']``, or a dataset's 'state' frames with a batch axis).
+  Returns a dict of [N] int arrays in {-1, 0, +1}:
+    rotation: sign of the block's net rotation over the episode (+1 counter-clockwise, i.e.
+      increasing angle), 0 if it turned less than ``min_rotation``.
+    around: sign of the angle the agent swept around the block's centre of gravity before the
+      block first moved (+1 counter-clockwise), 0 if less than ``min_sweep``.
+  """
+  st = np.asarray(states, np.float64)
+  ang = np.unwrap(st[:, :, 4], axis=0)
+  net = ang[-1] - ang[0]
+  rotation = np.where(np.abs(net) < min_rotation, 0, np.sign(net)).astype(np.int32)
+  moved = np.any(np.abs(np.diff(st[:, :, 2:5], axis=0)) > 1e-3, axis=-1)   # [T-1, N]
+  first = np.where(moved.any(0), moved.argmax(0), st.shape[0] - 1)
+  c, sn = np.cos(st[0, :, 4]), np.sin(st[0, :, 4])
+  cog = st[0, :, 2:4] + np.stack([c * geometry.BLOCK_COG[0] - sn * geometry.BLOCK_COG[1],
+                                  sn * geometry.BLOCK_COG[0] + c * geometry.BLOCK_COG[1]], -1)
+  rel = st[:, :, :2] - cog
+  phi = np.unwrap(np.arctan2(rel[..., 1], rel[..., 0]), axis=0)
+  sweep = phi[first, np.arange(st.shape[1])] - phi[0]
+  around = np.where(np.abs(sweep) < min_sweep, 0, np.sign(sweep)).astype(np.int32)
+  return dict(rotation=rotation, around=around)
 
 
 register_expert("pusht", "scripted", lambda env, **cfg: PushTExpert(env, **cfg), default=True)

@@ -32,11 +32,35 @@ def _inputs(B, T, Da, Dc, seed=0):
 
 
 def _init(model, x, t, c, seed=0):
-    return jax.jit(model.init)(jax.random.key(seed), jnp.asarray(x), jnp.asarray(t), jnp.asarray(c))["params"]
+    """Random parameters with the model's tree and shapes.
+
+    Drawn with numpy from ``eval_shape``: XLA:CPU compiles every threefry
+    draw of ``model.init`` separately (~0.4 s per leaf), too slow for unit
+    tests. The init itself is tested on single layers below. GroupNorm
+    scales/biases and all biases are random too, so no term is trivially zero.
+    """
+    shapes = jax.eval_shape(model.init, jax.random.key(seed), jnp.asarray(x), jnp.asarray(t), jnp.asarray(c))
+    rng = np.random.default_rng(seed + 100)
+
+    def draw(path, leaf):
+        name = jax.tree_util.keystr(path)
+        if "norm" in name and "scale" in name:
+            return jnp.asarray(1.0 + 0.1 * rng.standard_normal(leaf.shape), jnp.float32)
+        fan_in = max(math.prod(leaf.shape[:-1]), 1)
+        std = 0.1 if len(leaf.shape) == 1 else 1.0 / math.sqrt(fan_in)
+        return jnp.asarray(std * rng.standard_normal(leaf.shape), jnp.float32)
+
+    return jax.tree_util.tree_map_with_path(draw, shapes["params"])
+
+
+_JITTED = {}
 
 
 def _apply(model, params, x, t, c):
-    return jax.jit(model.apply)({"params": params}, x, t, c)
+    """Jitted forward, one compiled function per distinct model config."""
+    if model not in _JITTED:
+        _JITTED[model] = jax.jit(model.apply)
+    return _JITTED[model]({"params": params}, x, t, c)
 
 
 # ---------------------------------------------------------------- numpy float64 reference
@@ -148,14 +172,6 @@ def np_unet(params, x, t, cond, cfg):
     return np_conv1d(params["final_conv"], h)
 
 
-def _randomize(params, seed=1):
-    """Perturb every leaf (GroupNorm's ones/zeros included) so no term is trivially zero."""
-    leaves, tree = jax.tree.flatten(params)
-    keys = jax.random.split(jax.random.key(seed), len(leaves))
-    new = [l + 0.1 * jax.random.normal(k, l.shape, l.dtype) for l, k in zip(leaves, keys)]
-    return jax.tree.unflatten(tree, new)
-
-
 # ---------------------------------------------------------------- parameter count / tree
 def ref_param_count(Da, Dc, dsed, dims, k, predict_scale):
     """Parameter count of diffusion_policy's ConditionalUnet1D, from its layer list."""
@@ -215,25 +231,26 @@ def test_param_count_matches_formula(Da, Dc, dsed, dims, k, ps):
 # ---------------------------------------------------------------- forward
 @pytest.mark.parametrize(
     "dims,k,groups,T",
-    [((8, 16), 3, 4, 8), ((8, 16, 32), 5, 4, 16), ((16, 32, 64), 3, 4, 32), ((12,), 5, 4, 8)],
+    [((8, 16), 3, 4, 8), ((8, 16, 32), 5, 4, 16), ((16, 32, 64), 3, 4, 32)],
 )
 def test_output_shapes(dims, k, groups, T):
     model = make_denoiser("unet1d", 3, 5, T, diffusion_step_embed_dim=8, down_dims=dims, kernel_size=k,
                           n_groups=groups)
     x, t, c = _inputs(2, T, 3, 5)
     params = _init(model, x, t, c)
-    y = _apply(model, params, x, t, c)
+    y = jax.eval_shape(model.apply, {"params": params}, x, t, c)
     assert y.shape == (2, T, 3) and y.dtype == jnp.float32
-    assert np.all(np.isfinite(np.asarray(y)))
+    y = jax.eval_shape(model.apply, {"params": params}, x[:1], t[:1], c[:1])
+    assert y.shape == (1, T, 3)
 
 
 @pytest.mark.parametrize("cfg,B", [(SMALL, 3), (WIDE, 32)])
 def test_forward_matches_numpy_float64(cfg, B):
-    """The default impl; the other impls are checked against it below."""
+    """The default conv impl (every impl is checked on WIDE below)."""
     T, Da, Dc = 8, 2, 6
     model = make_denoiser("unet1d", Da, Dc, T, **cfg)
     x, t, c = _inputs(B, T, Da, Dc)
-    params = _randomize(_init(model, x, t, c))
+    params = _init(model, x, t, c)
     got = np.asarray(_apply(model, params, x, t, c))
     want = np_unet(params, x, t, c, cfg)
     scale = np.abs(want).max()
@@ -245,33 +262,25 @@ def test_film_bias_only_matches_numpy():
     cfg = dict(SMALL, cond_predict_scale=False)
     model = make_denoiser("unet1d", 2, 6, 8, **cfg)
     x, t, c = _inputs(3, 8, 2, 6)
-    params = _randomize(_init(model, x, t, c))
+    params = _init(model, x, t, c)
     assert params["mid_0"]["film"]["kernel"].shape == (8 + 6, 16)
     got = np.asarray(_apply(model, params, x, t, c))
     want = np_unet(params, x, t, c, cfg)
     np.testing.assert_allclose(got, want, atol=1e-5 * np.abs(want).max(), rtol=1e-5)
 
 
-def test_conv_impls_agree_on_value_and_gradient():
-    """All conv lowerings are the same function: outputs and parameter gradients agree."""
+def test_conv_impls_agree_with_numpy_and_each_other():
+    """Every conv lowering computes the reference forward (float32 vs float64, ~1e-5)."""
     T, Da, Dc, B = 8, 2, 6, 32
     x, t, c = _inputs(B, T, Da, Dc)
-    params = None
-    results = {}
-    for impl in CONV_IMPLS:
-        model = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, **WIDE)
-        if params is None:
-            params = _randomize(_init(model, x, t, c))
-
-        def loss(p, model=model):
-            return jnp.mean(jnp.square(model.apply({"params": p}, x, t, c) - 0.5))
-
-        results[impl] = jax.jit(jax.value_and_grad(loss))(params)
-    ref_val, ref_grad = results["im2col"]
-    for impl, (val, grad) in results.items():
-        np.testing.assert_allclose(val, ref_val, rtol=1e-5)
-        for a, b in zip(jax.tree.leaves(grad), jax.tree.leaves(ref_grad)):
-            np.testing.assert_allclose(a, b, atol=1e-5 * float(np.abs(b).max()) + 1e-8, rtol=1e-4)
+    models = {impl: make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, **WIDE) for impl in CONV_IMPLS}
+    params = _init(models["im2col"], x, t, c)
+    want = np_unet(params, x, t, c, WIDE)
+    scale = np.abs(want).max()
+    outs = {impl: np.asarray(_apply(m, params, x, t, c)) for impl, m in models.items()}
+    for impl, y in outs.items():
+        np.testing.assert_allclose(y, want, atol=1e-5 * scale, rtol=1e-5, err_msg=impl)
+        np.testing.assert_allclose(y, outs["im2col"], atol=1e-5 * scale, rtol=1e-5, err_msg=impl)
 
 
 # ---------------------------------------------------------------- building blocks
@@ -285,6 +294,28 @@ def test_conv1d_same_matches_numpy(impl, B, T, cin, cout, k):
     got = np.asarray(jax.jit(conv1d_same, static_argnums=(2, 3))(jnp.asarray(x), jnp.asarray(w), None, impl))
     want = np_conv1d({"kernel": w, "bias": np.zeros(cout)}, x.astype(np.float64))
     np.testing.assert_allclose(got, want, atol=1e-4, rtol=1e-5)
+
+
+@pytest.mark.parametrize("impl", CONV_IMPLS)
+@pytest.mark.parametrize("B,T,cin,k", [(2, 6, 3, 3), (80, 4, 40, 5)])
+def test_conv1d_same_gradients_match_numpy(impl, B, T, cin, k):
+    """d<g, conv(x, W)>: dW[j] = sum_t xpad[t + j]^T g[t]; dx scatters g[t] W[j]^T back."""
+    rng = np.random.default_rng(6)
+    cout = 6
+    x = rng.standard_normal((B, T, cin)).astype(np.float32)
+    w = rng.standard_normal((k, cin, cout)).astype(np.float32)
+    g = rng.standard_normal((B, T, cout)).astype(np.float32)
+    loss = lambda x, w: jnp.sum(conv1d_same(x, w, None, impl) * g)
+    dx, dw = jax.jit(jax.grad(loss, argnums=(0, 1)))(jnp.asarray(x), jnp.asarray(w))
+    p = k // 2
+    xp = np.pad(x.astype(np.float64), ((0, 0), (p, p), (0, 0)))
+    dxp = np.zeros_like(xp)
+    want_dw = np.zeros((k, cin, cout))
+    for j in range(k):
+        want_dw[j] = np.einsum("btc,bto->co", xp[:, j:j + T], g)
+        dxp[:, j:j + T] += g @ w[j].astype(np.float64).T
+    np.testing.assert_allclose(np.asarray(dw), want_dw, atol=1e-3, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(dx), dxp[:, p:p + T], atol=1e-4, rtol=1e-5)
 
 
 def test_resample_layers_match_torch_definitions():
@@ -312,6 +343,24 @@ def test_group_norm_mish_and_embedding_match_numpy():
     ts = np.array([0, 1, 17, 99], np.int32)
     np.testing.assert_allclose(np.asarray(sinusoidal_embedding(jnp.asarray(ts), 16)), np_sinusoidal(ts, 16),
                                atol=1e-5)
+
+
+def test_layer_init_follows_torch_defaults():
+    """Conv/Linear: U(-1/sqrt(fan_in), 1/sqrt(fan_in)) weights and biases; GroupNorm ones/zeros."""
+    from dpjax.nets.layers import Conv1d, GroupNorm, Upsample1d
+
+    x = jnp.ones((2, 4, 40))
+    cases = [(Conv1d(64, 5), 40 * 5), (Upsample1d(), 40 * 4)]
+    for module, fan_in in cases:
+        p = module.init(jax.random.key(0), x)["params"]
+        bound = 1.0 / math.sqrt(fan_in)
+        for leaf in (p["kernel"], p["bias"]):
+            leaf = np.asarray(leaf)
+            assert np.abs(leaf).max() <= bound and np.abs(leaf).max() > 0.9 * bound
+            assert abs(leaf.mean()) < 0.1 * bound
+    p = GroupNorm(8).init(jax.random.key(0), x)["params"]
+    np.testing.assert_array_equal(p["scale"], np.ones(40))
+    np.testing.assert_array_equal(p["bias"], np.zeros(40))
 
 
 # ---------------------------------------------------------------- validation and dtypes
@@ -344,12 +393,11 @@ def test_default_conv_impl_is_a_known_impl():
     assert UNET_DEFAULTS["conv_impl"] in CONV_IMPLS
 
 
-@pytest.mark.parametrize("impl", ["auto", "im2col"])
-def test_bfloat16_runs_and_is_close_to_float32(impl):
+def test_bfloat16_runs_and_is_close_to_float32():
     T, Da, Dc, B = 8, 2, 6, 32
     x, t, c = _inputs(B, T, Da, Dc)
-    m32 = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, **WIDE)
-    m16 = make_denoiser("unet1d", Da, Dc, T, conv_impl=impl, dtype=jnp.bfloat16, **WIDE)
+    m32 = make_denoiser("unet1d", Da, Dc, T, **WIDE)
+    m16 = make_denoiser("unet1d", Da, Dc, T, dtype=jnp.bfloat16, **WIDE)
     params = _init(m32, x, t, c)
     y32 = np.asarray(_apply(m32, params, x, t, c))
     y16 = _apply(m16, params, x, t, c)

@@ -1,0 +1,58 @@
+"""End to end on CPU: expert demos in MJX Push-T -> train -> batched eval CLI -> learned > untrained."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from conftest import ROOT
+
+
+def _quiet(*a, **k):
+  pass
+
+
+def test_collect_train_eval_beats_untrained(tmp_path):
+  # The BC baseline learns Push-T within a CPU test budget (diffusion needs more steps; its
+  # learning is checked on the bimodal task in test_train.py and by the main job).
+  import jax
+  from dpjax import collect, eval as eval_lib, policy as policy_lib, train
+  from dpjax.config import TrainConfig
+
+  store = collect.collect("pusht", 48, seed=0, batch=48, log=_quiet)
+  assert store.n_episodes == 48
+  assert store.meta["env"] == "pusht" and all(store.meta["per_episode"]["success"])
+  # Demonstrations end where the expert first succeeds.
+  assert store.episode_lengths().max() < 300
+  data = str(tmp_path / "demos")
+  store.save(data)
+
+  assert set(store.meta["per_episode"]) >= {"success", "spin", "side"}  # strategy labels
+  cfg = TrainConfig(workdir=str(tmp_path / "bc"), dataset=data, obs_keys=("keypoints",),
+                    policy="bc", down_dims=(32, 64), kernel_size=5, n_groups=8,
+                    step_embed_dim=64, batch_size=64, num_steps=1200, lr=1e-3, warmup_steps=50,
+                    log_every=1200, ckpt_every=1200, val_every=0, val_ratio=0.0)
+  train.train(cfg, log=_quiet)
+
+  # The eval CLI: one compiled batched program, per-episode JSON and an image strip.
+  out = tmp_path / "eval"
+  r = subprocess.run([sys.executable, "-m", "dpjax.eval", f"--checkpoint={cfg.workdir}",
+                      "--env=pusht", "--episodes=32", "--steps=300", f"--out={out}",
+                      "--strip_episodes=2"], cwd=ROOT, capture_output=True, text=True,
+                     env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"), timeout=600)
+  assert r.returncode == 0, r.stderr[-3000:]
+  with open(out / "eval.json") as f:
+    result = json.load(f)
+  assert len(result["episodes"]["score"]) == 32
+  assert os.path.getsize(out / "rollouts.png") > 1000
+  trained = result["summary"]["mean_max_coverage"]
+
+  policy, _, meta = policy_lib.load(cfg.workdir)
+  untrained_params = policy.init_params(jax.random.PRNGKey(0), meta["obs_dim"])
+  ev = eval_lib.Evaluator("pusht", policy, 32, seed=100_000)  # the CLI's default eval seed
+  untrained = ev.run(untrained_params)["mean_max_coverage"]
+  # Measured: ~0.24 trained vs ~0.10 untrained mean max coverage over the same 32 reset states.
+  assert np.isfinite(trained) and trained > untrained + 0.07, (trained, untrained)
