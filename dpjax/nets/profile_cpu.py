@@ -16,11 +16,44 @@ figure to compare on a shared machine: other processes inflate the median.
 ``--components`` adds layer-level timings (fwd + bwd, batch 256) of the
 alternatives that lost: lax.conv, transposed convolution, GroupNorm forms.
 
-Recorded on the 2-core Xeon (Ice Lake, AVX-512, no AMX / avx512_bf16 in
-this VM), jax 0.10.2, shared with other jobs (load 2-3). Reference: PyTorch
+Recorded table
+--------------
+2-core Xeon @ 2.6 GHz (Ice Lake: AVX-512 + VNNI; this VM exposes no AMX and
+no avx512_bf16), jax 0.10.2, float32 unless noted, shared with other jobs
+(the medians are inflated by them; compare the mins). Reference: PyTorch
 ConditionalUnet1D on the same 2 cores, 2860 ms / train step, 246 ms / DDIM-10.
 
-RECORDED
+  variant      train min train med train cpu ddim10 min ddim10 med
+  auto              1838      3927      3820      160.6      302.7
+  im2col            2039      4441      4190      154.6      296.2
+  taps              2140      4530      4400      336.7      638.6
+  xla                  -         -         -     4648.6     9557.5
+  auto-bf16         2230      4499      4300      219.1      440.6
+  (ms; train cpu = process user+sys CPU time per step. An earlier, quieter
+  run: train min auto 1725, im2col 1951, taps 1894, auto-bf16 1967 ms;
+  ddim10 min 153 / 144 / 328 / 214 ms. At batch 1 "auto" is im2col.)
+
+  "xla" (lax.conv for every stride-1 conv): the first train step (compile
+  included) took 433 s; its T=4, k=5 convs take seconds each.
+
+  layer (fwd+bwd, B=256)       lowering               min ms
+  conv k5 T=16 256->256        im2col / taps / xla    48.5 / 49.3 / 37.3
+  conv k5 T=8 512->512         im2col / taps / xla    58.7 / 74.7 / 71.1 (auto 52.4)
+  conv k5 T=4 1024->1024       im2col / taps / xla    142.1 / 114.1 / seconds
+  upsample T=4 512             polyphase / lax conv_transpose   38.9 / 1247.4
+  upsample T=8 256             polyphase / lax conv_transpose   23.0 / 1028.8
+  groupnorm+mish T=16 256      two-pass / one-pass    7.1 / 5.8
+  groupnorm+mish T=4 1024      two-pass / one-pass    9.6 / 10.2
+  (layer timings vary by ~30% run to run on the shared cores.)
+
+Conclusions: "auto" is the default (lax.conv where the kernel fits in the
+input, per-tap matmuls at the deepest level, im2col at small batch): 1.6x
+faster than the reference per train step and 1.5x per DDIM-10 chunk. Batch-1
+sampling is bound by streaming the 263 MB of float32 weights per forward.
+bfloat16 does not help on this CPU (no bf16 matmul units: its matmuls run
+at a half to a third of the float32 rate). The transposed conv stays polyphase
+matmuls (30-45x faster than lax's). GroupNorm stays two-pass: the one-pass
+form is no faster within the noise and loses precision when |mean| >> std.
 """
 
 from __future__ import annotations
@@ -37,10 +70,8 @@ from jax import lax
 
 from dpjax.nets import layers, make_denoiser
 
-RECORDED = """\
-variant       train min  train med  train cpu  ddim10 min  ddim10 med
-(filled in by the measurement run)
-"""
+_DOC = __doc__ or ""  # empty under python -OO
+RECORDED = _DOC[_DOC.find("Recorded table"):]
 
 PUSH_T = dict(action_dim=2, global_cond_dim=40, diffusion_step_embed_dim=256, down_dims=(256, 512, 1024),
               kernel_size=5, n_groups=8, cond_predict_scale=True)
@@ -208,7 +239,7 @@ def components(reps=5, batch=256):
 
 
 def main(argv=None):
-    ap = argparse.ArgumentParser(description=__doc__.split("RECORDED")[0],
+    ap = argparse.ArgumentParser(description=_DOC[:_DOC.find("Recorded table")],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--recorded", action="store_true", help="only print the recorded table")
     ap.add_argument("--variants", nargs="+", choices=sorted(VARIANTS), default=list(VARIANTS))
@@ -218,7 +249,6 @@ def main(argv=None):
     ap.add_argument("--components", action="store_true", help="also time layer-level alternatives")
     args = ap.parse_args(argv)
 
-    print("Recorded (see the module docstring):")
     print(RECORDED)
     if args.recorded:
         return

@@ -126,7 +126,7 @@ def test_causal_memory_mask():
 
 def test_dropout_only_in_training():
     x, t, c = _inputs()
-    model = make_denoiser("transformer", DA, DC, T, **dict(TINY, p_drop_emb=0.1))
+    model = make_denoiser("transformer", DA, DC, T, **dict(TINY, n_layer=1, p_drop_emb=0.1))
     params = _params(model, x, t, c)
     k1, k2 = jax.random.key(1), jax.random.key(2)
     ev = _apply(model, params, x, t, c)
@@ -136,7 +136,7 @@ def test_dropout_only_in_training():
     assert np.abs(tr1 - _apply(model, params, x, t, c, train=True, key=k2)).max() > 1e-3
     assert np.abs(tr1 - ev).max() > 1e-3
     # Zero rates: training mode is the eval forward.
-    model0 = make_denoiser("transformer", DA, DC, T, **dict(TINY, p_drop_attn=0.0))
+    model0 = make_denoiser("transformer", DA, DC, T, **dict(TINY, n_layer=1, p_drop_attn=0.0))
     np.testing.assert_allclose(_apply(model0, params, x, t, c, train=True, key=k1),
                                _apply(model0, params, x, t, c), atol=1e-6)
 

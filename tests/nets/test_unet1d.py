@@ -393,6 +393,18 @@ def test_default_conv_impl_is_a_known_impl():
     assert UNET_DEFAULTS["conv_impl"] in CONV_IMPLS
 
 
+def test_auto_never_picks_lax_conv_for_a_kernel_longer_than_the_input():
+    """lax.conv takes seconds there on XLA:CPU (profile_cpu); the choice is static per shape."""
+    from dpjax.nets.layers import _auto_impl
+
+    for batch in (1, 8, 256, 4096):
+        for length in (1, 2, 4):
+            for cin in (2, 64, 1024):
+                assert _auto_impl(batch, length, cin, 5) != "xla"
+    assert _auto_impl(256, 4, 1024, 5) == "taps"
+    assert _auto_impl(1, 16, 256, 5) == "im2col"  # batch-1 sampling: one weight-streaming matmul
+
+
 def test_bfloat16_runs_and_is_close_to_float32():
     T, Da, Dc, B = 8, 2, 6, 32
     x, t, c = _inputs(B, T, Da, Dc)
