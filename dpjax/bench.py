@@ -181,6 +181,8 @@ def table(rows):
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from dpjax.config import quiet_libraries
+  quiet_libraries()
   down = tuple(int(x) for x in _DOWN.value)
   rows = []
   for what in _WHAT.value:

@@ -102,6 +102,8 @@ def _jsonable(obj):
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from dpjax.config import quiet_libraries
+  quiet_libraries()
   if not FLAGS.out:
     raise app.UsageError("--out is required")
   if os.path.exists(FLAGS.out) and not FLAGS.overwrite:

@@ -175,3 +175,9 @@ def check_compatible(stored: dict[str, Any], cfg: TrainConfig, where: str):
 
 def dumps(cfg: TrainConfig) -> str:
   return json.dumps(cfg.to_dict(), indent=1, sort_keys=True)
+
+
+def quiet_libraries():
+  """CLI console hygiene: Orbax and friends log every checkpoint step at INFO through absl."""
+  from absl import logging
+  logging.set_verbosity(logging.WARNING)

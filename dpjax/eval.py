@@ -100,6 +100,8 @@ def rollout_strip(env, policy, params, seed: int, n_episodes: int, n_frames: int
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from dpjax.config import quiet_libraries
+  quiet_libraries()
   if not FLAGS.checkpoint:
     raise app.UsageError("--checkpoint is required")
   import jax

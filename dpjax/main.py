@@ -93,6 +93,8 @@ def run(log=print) -> list[dict]:
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from dpjax.config import quiet_libraries
+  quiet_libraries()
   try:
     run()
   except (ValueError, train_lib.TrainingError, RuntimeError) as e:

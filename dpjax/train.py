@@ -304,6 +304,8 @@ class _MetricsWriter:
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from dpjax.config import quiet_libraries
+  quiet_libraries()
   try:
     cfg = config_lib.config_from_flags()
     metrics = train(cfg)
