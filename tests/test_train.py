@@ -200,3 +200,17 @@ def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, random_dataset)
   step, meta = checkpoint.read_meta(cfg.workdir)
   assert np.isfinite(meta["metrics"]["loss"])
   assert all(np.all(np.isfinite(p)) for p in _params(cfg.workdir))
+
+
+def test_short_episodes_are_reported_by_count(tmp_path):
+  from dpjax import train
+  from dpjax.data import EpisodeStore
+  rng = np.random.default_rng(0)
+  eps = [{"obs/state": rng.standard_normal((n, 3)).astype(np.float32),
+          "action": rng.standard_normal((n, 2)).astype(np.float32)} for n in (20,) * 6 + (3, 2)]
+  data = str(tmp_path / "mixed")
+  EpisodeStore.from_episodes(eps, {"env": "synthetic"}).save(data)
+  lines = []
+  train.train(tiny_config(workdir=str(tmp_path / "run"), dataset=data, num_steps=1, ckpt_every=1),
+              log=lines.append)
+  assert any("2 of 8 training episodes are shorter" in l for l in lines), lines
