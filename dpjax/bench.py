@@ -19,7 +19,7 @@ import time
 
 from absl import app, flags
 
-_WHAT = flags.DEFINE_list("what", ["train", "ddim"], "train, ddim, env, eval")
+_WHAT = flags.DEFINE_list("what", ["train", "ddim"], "train, ddim, data, env, eval")
 _BATCH = flags.DEFINE_integer("batch", 256, "training batch")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes to time (float32, bfloat16)")
 _ITERS = flags.DEFINE_integer("iters", 10, "timed repetitions")
@@ -122,6 +122,41 @@ def bench_ddim(dtype, iters, batch, down_dims, conv_impl=""):
               ms_per_chunk=med * 1e3, compile_s=compile_s, device=jax.devices()[0].device_kind)
 
 
+def bench_data(iters, batch):
+  """Where batches come from: gathered on device inside the step, or gathered on the host (numpy)
+  and transferred per step, as a PyTorch DataLoader would. Same windows, same sizes."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  from dpjax import data as data_lib, step as step_lib
+  rng = np.random.default_rng(0)
+  n = 25_000
+  host = {"obs": rng.uniform(-1, 1, (n, 20)).astype(np.float32),
+          "action": rng.uniform(-1, 1, (n, 2)).astype(np.float32)}
+  windows, _ = data_lib.make_windows(np.arange(125, n + 1, 125), 16, 1, 7)
+  dev = jax.device_put(host)
+  dev_windows = jnp.asarray(windows)
+  gather = jax.jit(lambda d, w, k: step_lib.make_batch(d, w, k, batch, 2, 16))
+  jax.block_until_ready(gather(dev, dev_windows, jax.random.PRNGKey(0)))
+  keys = [jax.random.PRNGKey(i) for i in range(iters)]
+  it = iter(range(10 ** 9))
+  dev_s, _ = _median_time(lambda: jax.block_until_ready(
+      gather(dev, dev_windows, keys[next(it) % iters])), iters)
+  np_windows = np.asarray(windows)
+
+  def host_batch():
+    rows = rng.integers(0, len(np_windows), batch)
+    lo, hi, start = np_windows[rows].T  # (episode_start, episode_end, window_start)
+    idx = np.clip(start[:, None] + np.arange(16)[None], lo[:, None], hi[:, None] - 1)
+    b = {"obs": host["obs"][idx[:, :2]], "action": host["action"][idx]}
+    jax.block_until_ready(jax.device_put(b))
+
+  host_batch()
+  host_s, _ = _median_time(host_batch, iters)
+  return dict(bench="batch_source", batch=batch, on_device_gather_ms=dev_s * 1e3,
+              host_gather_and_transfer_ms=host_s * 1e3, device=jax.devices()[0].device_kind)
+
+
 def bench_env(env_name, batch, n_steps, iters):
   import jax
   import jax.numpy as jnp
@@ -192,6 +227,8 @@ def main(argv):
     elif what == "ddim":
       rows += [bench_ddim(d, _ITERS.value, int(b), down, c) for d in _DTYPES.value
                for b in _DDIM_BATCHES.value for c in _CONV.value]
+    elif what == "data":
+      rows.append(bench_data(max(_ITERS.value, 20), _BATCH.value))
     elif what == "env":
       rows += [bench_env(_ENV.value, int(b), _ENV_STEPS.value, _ITERS.value)
                for b in _ENV_BATCHES.value]
@@ -199,7 +236,7 @@ def main(argv):
       rows += [bench_eval(_ENV.value, _EPISODES.value, d, _ITERS.value, down)
                for d in _DTYPES.value]
     else:
-      raise app.UsageError(f"unknown benchmark {what!r}; use train, ddim, env, eval")
+      raise app.UsageError(f"unknown benchmark {what!r}; use train, ddim, data, env, eval")
     print(table(rows[-1:]), flush=True)
   print()
   print(table(rows))
