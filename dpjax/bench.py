@@ -220,29 +220,32 @@ def main(argv):
   quiet_libraries()
   down = tuple(int(x) for x in _DOWN.value)
   rows = []
+  jobs = []  # one thunk per table row
   for what in _WHAT.value:
     if what == "train":
-      rows += [bench_train(d, _ITERS.value, _BATCH.value, down, c) for d in _DTYPES.value
-               for c in _CONV.value]
+      jobs += [lambda d=d, c=c: bench_train(d, _ITERS.value, _BATCH.value, down, c)
+               for d in _DTYPES.value for c in _CONV.value]
     elif what == "ddim":
-      rows += [bench_ddim(d, _ITERS.value, int(b), down, c) for d in _DTYPES.value
-               for b in _DDIM_BATCHES.value for c in _CONV.value]
+      jobs += [lambda d=d, b=b, c=c: bench_ddim(d, _ITERS.value, int(b), down, c)
+               for d in _DTYPES.value for b in _DDIM_BATCHES.value for c in _CONV.value]
     elif what == "data":
-      rows.append(bench_data(max(_ITERS.value, 20), _BATCH.value))
+      jobs.append(lambda: bench_data(max(_ITERS.value, 20), _BATCH.value))
     elif what == "env":
-      rows += [bench_env(_ENV.value, int(b), _ENV_STEPS.value, _ITERS.value)
+      jobs += [lambda b=b: bench_env(_ENV.value, int(b), _ENV_STEPS.value, _ITERS.value)
                for b in _ENV_BATCHES.value]
     elif what == "eval":
-      rows += [bench_eval(_ENV.value, _EPISODES.value, d, _ITERS.value, down)
+      jobs += [lambda d=d: bench_eval(_ENV.value, _EPISODES.value, d, _ITERS.value, down)
                for d in _DTYPES.value]
     else:
       raise app.UsageError(f"unknown benchmark {what!r}; use train, ddim, data, env, eval")
+  for job in jobs:
+    rows.append(job())
     print(table(rows[-1:]), flush=True)
+    if _JSON.value:  # rewritten after every row, so a run cut short keeps what it measured
+      with open(_JSON.value, "w") as f:
+        json.dump(rows, f, indent=1)
   print()
   print(table(rows))
-  if _JSON.value:
-    with open(_JSON.value, "w") as f:
-      json.dump(rows, f, indent=1)
 
 
 if __name__ == "__main__":
