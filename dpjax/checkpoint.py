@@ -59,13 +59,22 @@ class Checkpointer:
     self.best.close()
 
 
-def read_meta(directory: str, step: int | None = None) -> tuple[int, dict[str, Any]]:
-  """The JSON metadata of a checkpoint directory (a workdir, its checkpoints/ or best/)."""
+def _open(directory: str, step: int | None):
+  """(manager directory, a read-only manager, the step: the given one or the latest)."""
   directory = resolve_dir(directory)
   mngr = _manager(directory, 1, best=False, create=False)
   step = mngr.latest_step() if step is None else step
   if step is None:
     raise CheckpointError(f"no checkpoint found in {directory}")
+  if step not in mngr.all_steps():
+    raise CheckpointError(f"no checkpoint at step {step} in {directory}; "
+                          f"available: {sorted(mngr.all_steps())}")
+  return directory, mngr, step
+
+
+def read_meta(directory: str, step: int | None = None) -> tuple[int, dict[str, Any]]:
+  """The JSON metadata of a checkpoint directory (a workdir, its checkpoints/ or best/)."""
+  directory, mngr, step = _open(directory, step)
   try:
     meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
   except Exception as e:  # orbax raises many types for unreadable files
@@ -79,11 +88,7 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
   Shapes are compared leaf by leaf first, so a checkpoint from another configuration fails with
   the names of the mismatching parameters instead of an opaque error.
   """
-  directory = resolve_dir(directory)
-  mngr = _manager(directory, 1, best=False, create=False)
-  step = mngr.latest_step() if step is None else step
-  if step is None:
-    raise CheckpointError(f"no checkpoint found in {directory}")
+  directory, mngr, step = _open(directory, step)
   try:
     stored = mngr.item_metadata(step)["state"]
   except Exception as e:
