@@ -51,7 +51,7 @@ def run(log=print) -> list[dict]:
 
   # ------------------------------------------------------------------ 2. training
   base = config_lib.config_from_flags()
-  rows = []
+  rows, evaluators = [], {}
   for i, kind in enumerate(_POLICIES.value):
     workdir = os.path.join(root, kind)
     cfg = base.replace(policy=kind, dataset=dataset, workdir=workdir)
@@ -62,18 +62,19 @@ def run(log=print) -> list[dict]:
 
     # ---------------------------------------------------------------- 3. batched evaluation
     log(f"[3/4] evaluating {kind} on {_EVAL_EPISODES.value} episodes")
-    policy, params, _ = policy_lib.load(workdir)
+    policy, params, meta = policy_lib.load(workdir)
     ev = eval_lib.Evaluator(_ENV.value, policy, _EVAL_EPISODES.value, seed=_EVAL_SEED.value)
+    evaluators[kind] = (ev, meta["obs_dim"])
     summary = ev.run(params)
     summary.update(policy=kind, train_s=round(train_s, 1), compile_s=ev.compile_s,
                    run_s=summary.pop("seconds"))
     rows.append(summary)
 
-  # untrained reference point: the same diffusion policy at initialisation
-  if "diffusion" in _POLICIES.value:
-    policy, _, meta = policy_lib.load(os.path.join(root, "diffusion"))
-    init = policy.init_params(jax.random.PRNGKey(FLAGS.seed), meta["obs_dim"])
-    ev = eval_lib.Evaluator(_ENV.value, policy, _EVAL_EPISODES.value, seed=_EVAL_SEED.value)
+  # untrained reference point: the same diffusion policy at initialisation, through the same
+  # compiled evaluation program (only the parameters differ)
+  if "diffusion" in evaluators:
+    ev, obs_dim = evaluators["diffusion"]
+    init = ev.policy.init_params(jax.random.PRNGKey(FLAGS.seed), obs_dim)
     summary = ev.run(init)
     summary.update(policy="untrained", run_s=summary.pop("seconds"), compile_s=ev.compile_s)
     rows.append(summary)
