@@ -69,6 +69,8 @@ class TrainConfig:
   log_every: int = 100              # console + metrics.jsonl every N steps
   ckpt_every: int = 1000            # checkpoint every N steps (and at the end)
   keep_ckpts: int = 3               # last N checkpoints kept for resuming
+  time_limit: float = 0.0           # seconds of training, then checkpoint and stop; rerun resumes
+                                    # (0 = none; SIGTERM, e.g. from a scheduler, does the same)
   val_every: int = 1000             # validation (denoising loss, sampled-chunk MSE) every N steps
   val_batches: int = 4              # validation batches per validation
   eval_env: str = ""                # env for periodic batched evaluation ("" = none)
@@ -102,7 +104,8 @@ class TrainConfig:
 
 # Flags that a run may change without invalidating a checkpoint (they do not shape the state).
 RUNTIME_KEYS = frozenset({
-    "workdir", "dataset", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "val_every",
+    "workdir", "dataset", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
+    "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
     "num_inference_steps", "eta", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",
 })

@@ -30,6 +30,30 @@ def _distributed_ready() -> bool:
   return bool(check()) if check is not None else False
 
 
+class _StopRequest:
+  """Asks the loop to checkpoint and stop: on SIGTERM (schedulers, `timeout`) or at a deadline."""
+
+  def __init__(self, deadline: float | None):
+    import signal
+    import threading
+    self.deadline, self.reason, self._previous = deadline, None, None
+    if threading.current_thread() is threading.main_thread():
+      self._previous = signal.signal(signal.SIGTERM, self._on_term)
+
+  def _on_term(self, signum, frame):
+    self.reason = "SIGTERM"
+
+  def requested(self) -> bool:
+    if self.reason is None and self.deadline is not None and time.time() >= self.deadline:
+      self.reason = "--time_limit reached"
+    return self.reason is not None
+
+  def restore(self):
+    if self._previous is not None:
+      import signal
+      signal.signal(signal.SIGTERM, self._previous)
+
+
 class TrainingError(RuntimeError):
   """A run that cannot go on (diverged loss, unusable data); the message says why."""
 
@@ -182,6 +206,8 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
       f"({len(train_windows)} windows), {len(devices)} device(s) [{devices[0].platform}], "
       f"batch {cfg.batch_size}, steps {start}->{cfg.num_steps}")
   pending, last_good, t_log, s_log = [], resume_step, time.time(), start
+  deadline = time.time() + cfg.time_limit if cfg.time_limit > 0 else None
+  stop = _StopRequest(deadline)
   best = None
   final_metrics: dict[str, Any] = {}
   for step in range(start, cfg.num_steps):
@@ -189,7 +215,7 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     pending.append(m)
     done = step + 1
     at_log = done % cfg.log_every == 0 or done == cfg.num_steps
-    preempted = stop_at is not None and done >= stop_at
+    preempted = (stop_at is not None and done >= stop_at) or stop.requested()
     at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
     at_eval = evaluator is not None and ((cfg.eval_every and done % cfg.eval_every == 0)
                                          or done == cfg.num_steps)
@@ -238,7 +264,12 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
         best = metric
     final_metrics = record
     if preempted:
+      if done < cfg.num_steps and stop.reason:
+        log(f"stopped at step {done} ({stop.reason}); checkpoint saved, rerun the same command to "
+            f"resume")
+        final_metrics["stopped"] = stop.reason
       break
+  stop.restore()
   ckpt.close()
   writer.close()
   if not final_metrics:

@@ -73,6 +73,28 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, random_dataset):
     np.testing.assert_array_equal(a, b)
 
 
+def test_sigterm_and_time_limit_checkpoint_then_resume_identically(tmp_path, random_dataset):
+  """A scheduler's SIGTERM (or --time_limit) stops after a checkpoint; the rerun loses nothing."""
+  import signal
+  from dpjax import checkpoint, train
+  full = tiny_config(workdir=str(tmp_path / "full"), dataset=random_dataset, log_every=1)
+  train.train(full, log=_quiet)
+
+  def term_at_step_2(line):
+    if line.startswith("step 2/"):
+      os.kill(os.getpid(), signal.SIGTERM)   # arrives mid-run, as from `timeout` or SLURM
+  cut = full.replace(workdir=str(tmp_path / "cut"))
+  out = train.train(cut, log=term_at_step_2)
+  assert out["stopped"] == "SIGTERM" and out["step"] == 3, out
+  assert checkpoint.read_meta(cut.workdir + "/checkpoints")[0] == 3
+  assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL   # handler removed afterwards
+  timed = cut.replace(time_limit=1e-9)                         # expires at once: one more step
+  assert train.train(timed, log=_quiet)["step"] == 4
+  train.train(cut, log=_quiet)
+  for a, b in zip(_params(full.workdir, ema=True), _params(cut.workdir, ema=True)):
+    np.testing.assert_array_equal(a, b)
+
+
 def _run(args, env=None, timeout=300):
   e = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
   e.update(env or {})
