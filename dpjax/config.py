@@ -16,7 +16,9 @@ from absl import flags
 class TrainConfig:
   # --- run -----------------------------------------------------------------------------------
   workdir: str = ""                 # run directory: checkpoints, metrics.jsonl, config.json
-  dataset: str = ""                 # dataset directory written by dpjax.collect (or converted)
+  dataset: str = ""                 # dpjax.collect output, a LeRobot dataset or a zarr buffer
+  dataset_keys: str = ""            # rename a LeRobot/zarr dataset's keys: SRC=DPJAX_KEY,...
+                                    # (e.g. observation.environment_state=obs/keypoints)
   seed: int = 0                     # fixes init, data order, noise, evaluation episodes
   # --- policy --------------------------------------------------------------------------------
   policy: str = "diffusion"         # "diffusion" | "bc" (MSE regression baseline, same trunk)
@@ -104,7 +106,7 @@ class TrainConfig:
 
 # Flags that a run may change without invalidating a checkpoint (they do not shape the state).
 RUNTIME_KEYS = frozenset({
-    "workdir", "dataset", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
+    "workdir", "dataset", "dataset_keys", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
     "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
     "num_inference_steps", "eta", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",

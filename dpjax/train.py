@@ -100,7 +100,7 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
         np.shape(x), replicated, lambda idx, x=np.asarray(x): x[idx]), tree)
 
   # ============================================================================ data
-  store = data_lib.EpisodeStore.load(cfg.dataset)
+  store = data_lib.open_dataset(cfg.dataset, key_map=cfg.dataset_keys or None)
   obs_all = np.concatenate([_key(store, f"obs/{k}").astype(np.float32) for k in cfg.obs_keys], -1)
   act_all = _key(store, "action").astype(np.float32)
   train_eps, val_eps = data_lib.split_episodes(store.n_episodes, cfg.val_ratio, cfg.seed,
@@ -340,7 +340,7 @@ def main(argv):
   try:
     cfg = config_lib.config_from_flags()
     metrics = train(cfg)
-  except (ValueError, TrainingError, FileNotFoundError) as e:
+  except (ValueError, TrainingError, FileNotFoundError, ImportError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(1)
   print(json.dumps(metrics))

@@ -8,6 +8,7 @@ from dpjax.data.episodes import (
     save,
     validate,
 )
+from dpjax.data.formats import detect_format, open_dataset, parse_key_map, save_dataset
 from dpjax.data.normalize import Normalizer
 from dpjax.data.windows import (
     WindowDataset,
@@ -28,6 +29,10 @@ __all__ = [
     "Normalizer",
     "WindowDataset",
     "check_episode_ends",
+    "detect_format",
+    "open_dataset",
+    "parse_key_map",
+    "save_dataset",
     "gather_windows",
     "load",
     "make_windows",

@@ -279,6 +279,38 @@ def _fsync_dir(path: str) -> None:
         os.close(fd)
 
 
+def fsync_tree(root: str) -> None:
+    """Flushes every file and directory under ``root`` before it is renamed into place."""
+    for dirpath, _, files in os.walk(root):
+        for name in files:
+            _fsync_dir(os.path.join(dirpath, name))  # os.open + fsync works on files too
+        _fsync_dir(dirpath)
+
+
+def install_dir(tmp: str, path: str) -> None:
+    """Moves the finished directory ``tmp`` to ``path`` (a sibling), replacing what is there.
+
+    Every dataset writer builds its output in a temporary sibling and ends here, so a crash at
+    any point leaves either the old dataset or the new one, never a mix. An existing ``path``
+    is renamed aside first and deleted only once the new one is in place.
+    """
+    parent, name = os.path.split(os.path.abspath(path))
+    old = None
+    if os.path.exists(path):
+        old = tempfile.mkdtemp(prefix=f".{name}.old-", dir=parent)
+        os.rmdir(old)  # only reserve a unique name; rename needs it absent
+        os.rename(path, old)
+    try:
+        os.rename(tmp, path)
+    except BaseException:
+        if old is not None:
+            os.rename(old, path)
+        raise
+    _fsync_dir(parent)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
 def save(store: EpisodeStore, path: str | os.PathLike, overwrite: bool = False) -> None:
     """Validates and writes ``store`` to directory ``path``.
 
@@ -316,20 +348,7 @@ def save(store: EpisodeStore, path: str | os.PathLike, overwrite: bool = False) 
             json.dump(header, f, indent=1, allow_nan=False)
             f.flush()
             os.fsync(f.fileno())
-        old = None
-        if os.path.exists(path):
-            old = tempfile.mkdtemp(prefix=f".{name}.old-", dir=parent)
-            os.rmdir(old)  # only reserve a unique name; rename needs it absent
-            os.rename(path, old)
-        try:
-            os.rename(tmp, path)
-        except BaseException:
-            if old is not None:
-                os.rename(old, path)
-            raise
-        _fsync_dir(parent)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        install_dir(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -1,0 +1,111 @@
+"""Dataset tools: inspect, filter and convert demonstration datasets.
+
+  python -m dpjax.data inspect DATASET [--plots=DIR] [--json=FILE] [--ref=DATASET]
+  python -m dpjax.data filter DATASET --out=DIR [--max_jerk_percentile=90] [--drop_outliers]
+  python -m dpjax.data convert SRC DST --to=lerobot|zarr|dpjax [--keys=SRC=DST,...]
+
+DATASET may be a dpjax episode store, a LeRobot dataset (v3.0 or v2.1) or a diffusion_policy
+zarr replay buffer; ``--keys`` renames the source's keys (LeRobot features or zarr arrays) to
+dpjax keys, e.g. ``--keys=observation.environment_state=obs/keypoints,action=action``.
+Nothing is ever written over an existing dataset unless ``--overwrite`` is given.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+from absl import app, flags
+
+COMMANDS = ("inspect", "filter", "convert")
+
+if __name__ == "__main__":
+  flags.DEFINE_string("keys", "", "rename/select source keys: SRC=DPJAX_KEY,...")
+  flags.DEFINE_string("action_key", "action", "the action key (inspect, filter)")
+  flags.DEFINE_string("ref", "", "inspect: take normalisation limits from this dataset instead")
+  flags.DEFINE_string("plots", "", "inspect: write PNG plots into this directory")
+  flags.DEFINE_string("json", "", "inspect: also write the report as JSON here")
+  flags.DEFINE_integer("max_modes", 0, "inspect: most strategy modes to consider (0 = default)")
+  flags.DEFINE_float("max_jerk_percentile", 90.0,
+                     "filter: drop episodes whose jerk is above this percentile")
+  flags.DEFINE_bool("drop_outliers", False, "filter: also drop outlier episodes")
+  flags.DEFINE_bool("drop_inconsistent", False, "filter: also drop unit/frame mix-ups")
+  flags.DEFINE_string("out", "", "filter: output dataset directory")
+  flags.DEFINE_enum("to", "dpjax", ["dpjax", "lerobot", "zarr"], "convert: output format")
+  flags.DEFINE_float("fps", 0.0, "convert to lerobot: frame rate (default: the dataset's)")
+  flags.DEFINE_string("task", "", "convert to lerobot: the task string of every episode")
+  flags.DEFINE_string("robot_type", "unknown", "convert to lerobot: robot_type in info.json")
+  flags.DEFINE_bool("overwrite", False, "replace an existing output dataset")
+
+FLAGS = flags.FLAGS
+
+
+def _usage(msg: str):
+  raise app.UsageError(f"{msg}\n\n{__doc__}")
+
+
+def _inspect(dataset: str):
+  from dpjax.data import formats, quality
+  store = formats.open_dataset(dataset, key_map=FLAGS.keys or None)
+  ref = formats.open_dataset(FLAGS.ref) if FLAGS.ref else None
+  report = quality.inspect(store, action_key=FLAGS.action_key, ref_store=ref,
+                           max_jerk_percentile=FLAGS.max_jerk_percentile,
+                           n_modes=FLAGS.max_modes or None)
+  print(report.to_markdown())
+  if FLAGS.json:
+    with open(FLAGS.json, "w") as f:
+      json.dump(report.to_json(), f, indent=1)
+    print(f"wrote {FLAGS.json}")
+  if FLAGS.plots:
+    os.makedirs(FLAGS.plots, exist_ok=True)
+    for p in quality.plot_report(store, report, FLAGS.plots):
+      print(f"wrote {p}")
+
+
+def _filter(dataset: str):
+  from dpjax.data import formats, quality
+  if not FLAGS.out:
+    _usage("filter needs --out=DIR")
+  if os.path.exists(FLAGS.out) and not FLAGS.overwrite:
+    raise FileExistsError(f"{FLAGS.out} exists; pass --overwrite to replace it")
+  store = formats.open_dataset(dataset, key_map=FLAGS.keys or None)
+  kept, summary = quality.filter_episodes(store, max_jerk_percentile=FLAGS.max_jerk_percentile,
+                                          drop_outliers=FLAGS.drop_outliers,
+                                          drop_inconsistent=FLAGS.drop_inconsistent)
+  formats.save_dataset(kept, FLAGS.out, overwrite=FLAGS.overwrite)
+  print(json.dumps(summary, indent=1))
+  print(f"kept {kept.n_episodes} of {store.n_episodes} episodes -> {FLAGS.out}")
+
+
+def _convert(src: str, dst: str):
+  from dpjax.data import formats
+  store = formats.open_dataset(src, key_map=FLAGS.keys or None)
+  kw = {}
+  if FLAGS.to == "lerobot":
+    kw = dict(fps=FLAGS.fps or None, task=FLAGS.task, robot_type=FLAGS.robot_type)
+  formats.save_dataset(store, dst, fmt=FLAGS.to, overwrite=FLAGS.overwrite, **kw)
+  print(f"wrote {store.n_episodes} episodes ({store.n_frames} frames, keys "
+        f"{sorted(store.data)}) as {FLAGS.to} to {dst}")
+
+
+def main(argv):
+  args = argv[1:]
+  if not args or args[0] not in COMMANDS:
+    _usage(f"give a command: one of {COMMANDS}")
+  cmd, rest = args[0], args[1:]
+  want = 2 if cmd == "convert" else 1
+  if len(rest) != want:
+    _usage(f"{cmd} takes {want} path argument(s), got {rest}")
+  from dpjax.config import quiet_libraries
+  from dpjax.data import DatasetError
+  quiet_libraries()
+  try:
+    {"inspect": _inspect, "filter": _filter, "convert": _convert}[cmd](*rest)
+  except (DatasetError, ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(1)
+
+
+if __name__ == "__main__":
+  app.run(main)
