@@ -3,6 +3,7 @@
     python -m dpjax.bench --what=train,ddim            # reference U-Net: train step, DDIM-10 chunk
     python -m dpjax.bench --what=env --env=pusht --batches=1024,8192
     python -m dpjax.bench --what=eval --env=pusht --episodes=500
+    python -m dpjax.bench --what=seeds --seeds=4 --down_dims=64,128 --batch=64   # vmapped seeds
 
 `train` times the exact jitted step of `dpjax.train` (window gather + loss + AdamW + EMA) on the
 reference Push-T state configuration (2-D actions, 40-D condition, down dims 256/512/1024) with a
@@ -19,7 +20,8 @@ import time
 
 from absl import app, flags
 
-_WHAT = flags.DEFINE_list("what", ["train", "ddim"], "train, ddim, data, env, eval")
+_WHAT = flags.DEFINE_list("what", ["train", "ddim"], "train, ddim, data, env, eval, seeds")
+_SEEDS = flags.DEFINE_list("seeds", ["4"], "seeds: numbers of vmapped seeds to time")
 _BATCH = flags.DEFINE_integer("batch", 256, "training batch")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes to time (float32, bfloat16)")
 _ITERS = flags.DEFINE_integer("iters", 10, "timed repetitions")
@@ -60,42 +62,72 @@ def _policy(cfg, obs_dim=20, action_dim=2):
   return policy_lib.make_policy(cfg, norm, obs_dim, action_dim)
 
 
-def bench_train(dtype, iters, batch, down_dims, conv_impl=""):
+def _train_setup(cfg, batch):
+  """The reference step (gather + loss + AdamW + EMA) on a Push-T-sized random dataset."""
   import jax
   import jax.numpy as jnp
   import numpy as np
-  from dpjax import optim, state as state_lib, step as step_lib
-  cfg = reference_config(dtype, down_dims, batch, conv_impl)
+  from dpjax import data as data_lib, optim, state as state_lib, step as step_lib
   policy = _policy(cfg)
   opt_cfg, ema_cfg = state_lib.optim_configs(cfg)
-  tx = optim.make_optimizer(opt_cfg)
-  step = jax.jit(step_lib.make_train_step(policy, tx, ema_cfg, optim.lr_schedule(opt_cfg),
-                                          batch, cfg.n_obs, cfg.horizon), donate_argnums=0)
+  step = step_lib.make_train_step(policy, optim.make_optimizer(opt_cfg), ema_cfg,
+                                  optim.lr_schedule(opt_cfg), batch, cfg.n_obs, cfg.horizon)
   rng = np.random.default_rng(0)
   n = 25_000  # about the size of the reference Push-T dataset (206 episodes)
   data = {"obs": jnp.asarray(rng.uniform(-1, 1, (n, 20)), jnp.float32),
           "action": jnp.asarray(rng.uniform(-1, 1, (n, 2)), jnp.float32)}
-  ends = np.arange(125, n + 1, 125)
-  from dpjax import data as data_lib
-  windows, _ = data_lib.make_windows(ends, 16, 1, 7)
-  windows = jnp.asarray(windows)
-  state = jax.jit(lambda: state_lib.init_state(policy, cfg, jax.random.PRNGKey(0), 20))()
-  n_params = sum(x.size for x in jax.tree.leaves(state.params))
-  t0 = time.perf_counter()
-  compiled = step.lower(state, data, windows).compile()
-  compile_s = time.perf_counter() - t0
+  windows, _ = data_lib.make_windows(np.arange(125, n + 1, 125), 16, 1, 7)
+  init = lambda key: state_lib.init_state(policy, cfg, key, 20)
+  return step, init, data, jnp.asarray(windows)
+
+
+def _time_steps(compiled, state, args, iters):
+  """Median seconds per step, after two warm-up steps; the state is donated and carried."""
+  import jax
   holder = [state]
 
   def once():
-    holder[0], m = compiled(holder[0], data, windows)
+    holder[0], m = compiled(holder[0], *args)
     jax.block_until_ready(m["loss"])
 
   once()
   once()
-  med, _ = _median_time(once, iters)
+  return _median_time(once, iters)[0]
+
+
+def bench_train(dtype, iters, batch, down_dims, conv_impl=""):
+  import jax
+  cfg = reference_config(dtype, down_dims, batch, conv_impl)
+  step, init, data, windows = _train_setup(cfg, batch)
+  state = jax.jit(init)(jax.random.PRNGKey(0))
+  n_params = sum(x.size for x in jax.tree.leaves(state.params))
+  t0 = time.perf_counter()
+  compiled = jax.jit(step, donate_argnums=0).lower(state, data, windows).compile()
+  compile_s = time.perf_counter() - t0
+  med = _time_steps(compiled, state, (data, windows), iters)
   return dict(bench="train_step", dtype=dtype, conv=conv_impl or "default", batch=batch, n_params=int(n_params),
               ms_per_step=med * 1e3, samples_per_s=batch / med, compile_s=compile_s,
               device=jax.devices()[0].device_kind)
+
+
+def bench_seeds(n_seeds, iters, batch, down_dims):
+  """K seeds stepped by one vmapped program (dpjax.seeds) against K single-seed steps."""
+  import jax
+  import jax.numpy as jnp
+  cfg = reference_config("float32", down_dims, batch)
+  step, init, data, windows = _train_setup(cfg, batch)
+  single = jax.jit(step, donate_argnums=0)
+  one_s = _time_steps(single, jax.jit(init)(jax.random.PRNGKey(0)), (data, windows), iters)
+  keys = jnp.stack([jax.random.PRNGKey(s) for s in range(n_seeds)])
+  stacked = jax.jit(jax.vmap(init))(keys)
+  stack = lambda x: jnp.broadcast_to(x, (n_seeds,) + x.shape)
+  args = (jax.tree.map(stack, data), stack(windows), jnp.full((n_seeds,), windows.shape[0]))
+  vmapped = jax.jit(jax.vmap(step), donate_argnums=0)
+  k_s = _time_steps(vmapped, stacked, args, iters)
+  return dict(bench="seeds_vmapped", seeds=n_seeds, batch=batch,
+              down_dims=",".join(map(str, down_dims)), one_seed_ms=one_s * 1e3,
+              sequential_ms=n_seeds * one_s * 1e3, vmapped_ms=k_s * 1e3,
+              speedup=n_seeds * one_s / k_s, device=jax.devices()[0].device_kind)
 
 
 def bench_ddim(dtype, iters, batch, down_dims, conv_impl=""):
@@ -236,8 +268,11 @@ def main(argv):
     elif what == "eval":
       jobs += [lambda d=d: bench_eval(_ENV.value, _EPISODES.value, d, _ITERS.value, down)
                for d in _DTYPES.value]
+    elif what == "seeds":
+      jobs += [lambda k=k: bench_seeds(int(k), _ITERS.value, _BATCH.value, down)
+               for k in _SEEDS.value]
     else:
-      raise app.UsageError(f"unknown benchmark {what!r}; use train, ddim, data, env, eval")
+      raise app.UsageError(f"unknown benchmark {what!r}; use train, ddim, data, env, eval, seeds")
   for job in jobs:
     rows.append(job())
     print(table(rows[-1:]), flush=True)

@@ -20,6 +20,8 @@ class TrainConfig:
   dataset_keys: str = ""            # rename a LeRobot/zarr dataset's keys: SRC=DPJAX_KEY,...
                                     # (e.g. observation.environment_state=obs/keypoints)
   seed: int = 0                     # fixes init, data order, noise, evaluation episodes
+  seeds: tuple[int, ...] = ()       # train these seeds as one vmapped program into
+                                    # WORKDIR/seed_<s> (dpjax/seeds.py); () = just --seed
   # --- policy --------------------------------------------------------------------------------
   policy: str = "diffusion"         # "diffusion" | "bc" (MSE regression baseline, same trunk)
   obs_keys: tuple = ("keypoints",)  # observation entries concatenated as the condition
@@ -97,7 +99,7 @@ class TrainConfig:
     kw = {}
     for k, v in d.items():
       default = names[k].default
-      kw[k] = tuple(type(default[0])(x) for x in v) if isinstance(default, tuple) else v
+      kw[k] = tuple(_element_type(names[k])(x) for x in v) if isinstance(default, tuple) else v
     return cls(**kw)
 
   def replace(self, **kw) -> "TrainConfig":
@@ -106,7 +108,7 @@ class TrainConfig:
 
 # Flags that a run may change without invalidating a checkpoint (they do not shape the state).
 RUNTIME_KEYS = frozenset({
-    "workdir", "dataset", "dataset_keys", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
+    "workdir", "seeds", "dataset", "dataset_keys", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
     "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
     "num_inference_steps", "eta", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",
@@ -153,12 +155,20 @@ def define_flags(flag_values=flags.FLAGS):
       flags.DEFINE_string(name, default, text, flag_values=flag_values)
 
 
+def _element_type(f: dataclasses.Field) -> type:
+  """Element type of a tuple field (its annotation, e.g. 'tuple[int, ...]', when it is empty)."""
+  if f.default:
+    return type(f.default[0])
+  ann = str(f.type)
+  return next((t for t in (int, float) if f"[{t.__name__}" in ann), str)
+
+
 def config_from_flags(flag_values=flags.FLAGS) -> TrainConfig:
   kw = {}
   for f in dataclasses.fields(TrainConfig):
     v = flag_values[f.name].value
     if isinstance(f.default, tuple):
-      cast = type(f.default[0])
+      cast = _element_type(f)
       try:
         v = tuple(cast(x) for x in v)
       except ValueError as e:

@@ -5,7 +5,8 @@
 Physics, observation history, policy (DDIM or DDPM, receding horizon) and metrics run inside one
 `lax.scan` (dpjax.rollout); the host sees only the final per-episode metrics. Writes
 `eval.json` (summary + per-episode results + timings) and `rollouts.png` (an image strip of a few
-episodes) to --out (default: CHECKPOINT/eval).
+episodes) to --out (default: CHECKPOINT/eval). The summary's `latency_ms` is the median wall time
+of one action chunk at batch 1 after compilation (dpjax.latency): the per-replan cost on a robot.
 """
 from __future__ import annotations
 
@@ -32,6 +33,7 @@ def define_flags():
   flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
   flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/eval)")
   flags.DEFINE_integer("strip_episodes", 4, "episodes shown in rollouts.png (0 = none)")
+  flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls behind latency_ms")
 
 
 class Evaluator:
@@ -129,8 +131,9 @@ def main(argv):
   os.makedirs(out, exist_ok=True)
   ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed)
   result, elapsed = ev.run_full(params)
-  from dpjax import rollout as rollout_lib
+  from dpjax import latency, rollout as rollout_lib
   summary = rollout_lib.summarize(result)
+  summary.update(latency.chunk_latency(policy, params, FLAGS.latency_iters))
   summary.update(env=env_name, checkpoint=os.path.abspath(FLAGS.checkpoint),
                  policy=policy.kind, sampler=getattr(policy, "sampler", None),
                  num_inference_steps=getattr(policy, "num_inference_steps", None),
@@ -150,7 +153,8 @@ def format_table(rows: list[dict]) -> str:
   """A Markdown table of evaluation summaries (the report every result ends with)."""
   cols = [("policy", "policy"), ("n_episodes", "episodes"), ("mean_score", "mean max score"), ("mean_max_coverage", "mean max coverage"),
           ("success_rate", "success"), ("mean_length", "mean length"),
-          ("smoothness", "smoothness"), ("jerk", "jerk"), ("run_s", "eval s"),
+          ("smoothness", "smoothness"), ("jerk", "jerk"), ("latency_ms", "chunk ms"),
+          ("run_s", "eval s"),
           ("compile_s", "compile s")]
   cols = [c for c in cols if any(c[0] in r for r in rows)]
   lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]

@@ -17,9 +17,15 @@ def _global_norm(tree):
   return norm(tree) if norm is not None else optax.global_norm(tree)
 
 
-def make_batch(data, windows, key, batch_size: int, n_obs: int, horizon: int, sharding=None):
-  """Sample `batch_size` windows; obs keeps the first n_obs frames, action the whole horizon."""
-  rows = data_lib.sample_rows(key, windows.shape[0], batch_size)
+def make_batch(data, windows, key, batch_size: int, n_obs: int, horizon: int, sharding=None,
+               n_windows=None):
+  """Sample `batch_size` windows; obs keeps the first n_obs frames, action the whole horizon.
+
+  `n_windows` (default: all rows of `windows`) samples only the first rows, so runs whose window
+  tables differ in length can be padded to one shape and vmapped (dpjax.seeds).
+  """
+  rows = data_lib.sample_rows(key, windows.shape[0] if n_windows is None else n_windows,
+                              batch_size)
   win = data_lib.gather_windows(data, windows, rows, horizon)
   batch = {"obs": win["obs"][:, :n_obs], "action": win["action"]}
   if sharding is not None:
@@ -31,10 +37,11 @@ def make_train_step(policy, tx, ema_cfg: optim.EMAConfig, lr_fn, batch_size: int
                     horizon: int, batch_sharding=None):
   """(state, data, windows) -> (state, metrics): sample, loss, AdamW update, EMA update."""
 
-  def train_step(state, data, windows):
+  def train_step(state, data, windows, n_windows=None):
     key = jax.random.fold_in(state.rng, state.step)
     key_batch, key_loss = jax.random.split(key)
-    batch = make_batch(data, windows, key_batch, batch_size, n_obs, horizon, batch_sharding)
+    batch = make_batch(data, windows, key_batch, batch_size, n_obs, horizon, batch_sharding,
+                       n_windows)
     loss, grads = jax.value_and_grad(policy.loss)(state.params, batch, key_loss)
     updates, opt_state = tx.update(grads, state.opt_state, state.params)
     params = optax.apply_updates(state.params, updates)

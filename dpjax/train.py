@@ -8,6 +8,7 @@ order, noise and timesteps depend only on (seed, step).
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -100,22 +101,10 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
         np.shape(x), replicated, lambda idx, x=np.asarray(x): x[idx]), tree)
 
   # ============================================================================ data
-  store = data_lib.open_dataset(cfg.dataset, key_map=cfg.dataset_keys or None)
-  obs_all = np.concatenate([_key(store, f"obs/{k}").astype(np.float32) for k in cfg.obs_keys], -1)
-  act_all = _key(store, "action").astype(np.float32)
-  train_eps, val_eps = data_lib.split_episodes(store.n_episodes, cfg.val_ratio, cfg.seed,
-                                               cfg.max_train_episodes or None)
-  pad_before, pad_after = cfg.n_obs - 1, cfg.n_action - 1
-  train_windows, n_short = data_lib.make_windows(store.episode_ends, cfg.horizon, pad_before,
-                                                 pad_after, train_eps)
-  if n_short:
-    log(f"note: {n_short} of {len(train_eps)} training episodes are shorter than one window "
-        f"(horizon {cfg.horizon}, padding {pad_before}+{pad_after}) and yield no samples")
-  if len(train_windows) == 0:
-    raise TrainingError(f"no training windows: all {len(train_eps)} training episodes are too "
-                        f"short for horizon {cfg.horizon}")
-  val_windows, _ = (data_lib.make_windows(store.episode_ends, cfg.horizon, pad_before, pad_after,
-                                          val_eps) if len(val_eps) else (np.zeros((0, 3), np.int32), 0))
+  td = load_training_data(cfg, log)
+  store, obs_all, act_all = td.store, td.obs_all, td.act_all
+  train_eps, val_eps, train_windows, val_windows = (td.train_eps, td.val_eps, td.train_windows,
+                                                    td.val_windows)
 
   ckpt = checkpoint.Checkpointer(cfg.workdir, keep=cfg.keep_ckpts)
   resume_step = ckpt.latest_step()
@@ -124,9 +113,7 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     config_lib.check_compatible(meta["config"], cfg, cfg.workdir)
     normalizer = Normalizer.from_dict(meta["normalizer"])  # exactly the statistics it trained with
   else:
-    train_rows = _frames_of(store.episode_ends, train_eps)
-    normalizer = Normalizer.fit({"obs": obs_all[train_rows], "action": act_all[train_rows]},
-                                {"obs": cfg.obs_norm, "action": "limits"})
+    normalizer = td.fit_normalizer(cfg)
   obs_dim, action_dim = obs_all.shape[-1], act_all.shape[-1]
   # The whole (normalised) dataset lives on the device; windows are gathered inside the step.
   data = put_replicated({"obs": np.asarray(normalizer.normalize("obs", obs_all)),
@@ -278,6 +265,48 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
   return final_metrics
 
 
+@dataclasses.dataclass
+class TrainingData:
+  """A run's dataset on the host: flat arrays, its episode split and window tables."""
+  store: Any
+  obs_all: Any              # float32 [N, obs_dim]: the obs keys concatenated
+  act_all: Any              # float32 [N, action_dim]
+  train_eps: Any
+  val_eps: Any
+  train_windows: Any        # int32 [W, 3]: (episode_start, episode_end, window_start)
+  val_windows: Any
+
+  def fit_normalizer(self, cfg):
+    """Statistics of the training episodes only, as the reference computes them."""
+    from dpjax.data.normalize import Normalizer
+    rows = _frames_of(self.store.episode_ends, self.train_eps)
+    return Normalizer.fit({"obs": self.obs_all[rows], "action": self.act_all[rows]},
+                          {"obs": cfg.obs_norm, "action": "limits"})
+
+
+def load_training_data(cfg: config_lib.TrainConfig, log=print) -> TrainingData:
+  """Read the dataset, split it by episode (seeded by --seed) and build the window tables."""
+  import numpy as np
+  from dpjax import data as data_lib
+  store = data_lib.open_dataset(cfg.dataset, key_map=cfg.dataset_keys or None)
+  obs_all = np.concatenate([_key(store, f"obs/{k}").astype(np.float32) for k in cfg.obs_keys], -1)
+  act_all = _key(store, "action").astype(np.float32)
+  train_eps, val_eps = data_lib.split_episodes(store.n_episodes, cfg.val_ratio, cfg.seed,
+                                               cfg.max_train_episodes or None)
+  pad_before, pad_after = cfg.n_obs - 1, cfg.n_action - 1
+  train_windows, n_short = data_lib.make_windows(store.episode_ends, cfg.horizon, pad_before,
+                                                 pad_after, train_eps)
+  if n_short:
+    log(f"note: {n_short} of {len(train_eps)} training episodes are shorter than one window "
+        f"(horizon {cfg.horizon}, padding {pad_before}+{pad_after}) and yield no samples")
+  if len(train_windows) == 0:
+    raise TrainingError(f"no training windows: all {len(train_eps)} training episodes are too "
+                        f"short for horizon {cfg.horizon}")
+  val_windows, _ = (data_lib.make_windows(store.episode_ends, cfg.horizon, pad_before, pad_after,
+                                          val_eps) if len(val_eps) else (np.zeros((0, 3), np.int32), 0))
+  return TrainingData(store, obs_all, act_all, train_eps, val_eps, train_windows, val_windows)
+
+
 def _key(store, key):
   if key not in store.data:
     raise ValueError(f"dataset has no key {key!r}; it has {sorted(store.data)}")
@@ -339,7 +368,11 @@ def main(argv):
   quiet_libraries()
   try:
     cfg = config_lib.config_from_flags()
-    metrics = train(cfg)
+    if cfg.seeds:
+      from dpjax import seeds
+      metrics = seeds.train_seeds(cfg)
+    else:
+      metrics = train(cfg)
   except (ValueError, TrainingError, FileNotFoundError, ImportError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(1)

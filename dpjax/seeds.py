@@ -1,0 +1,159 @@
+"""Several seeds of one configuration trained as one vmapped program.
+
+  python -m dpjax.train --flagfile=experiments/pusht_quickstart.flags --workdir=runs/qs \
+      --seeds=0,1,2
+
+Small models leave an accelerator (or a CPU) mostly idle, so K seeds stacked along a leading axis
+and stepped by `jax.vmap` of the ordinary train step take much less than K times one seed's time
+(`python -m dpjax.bench --what=seeds` measures it). Each seed is exactly the run
+`--seed=s --workdir=WORKDIR/seed_s` would be: its own episode split, normaliser, initialisation,
+data order and noise, and its checkpoints go to that workdir in the usual format, so `dpjax.eval`,
+`dpjax.policy.load`, grids and reports read it as a single run, and the single-run command can
+resume it. Window tables of different lengths are padded to one shape; each seed samples only
+its own rows.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+from dpjax import config as config_lib
+
+
+def seed_workdir(workdir: str, seed: int) -> str:
+  return os.path.join(workdir, f"seed_{seed}")
+
+
+def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) -> list[dict]:
+  """Train every seed in `cfg.seeds`; returns each seed's final metrics (as `train.train`)."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+
+  from dpjax import checkpoint, optim, policy as policy_lib, state as state_lib
+  from dpjax import step as step_lib
+  from dpjax.data.normalize import Normalizer
+  from dpjax.train import TrainingError, _StopRequest, load_training_data
+
+  # ============================================================================ setup
+  seeds = [int(s) for s in cfg.seeds]
+  if len(set(seeds)) != len(seeds):
+    raise ValueError(f"--seeds has duplicates: {seeds}")
+  if not cfg.workdir or not cfg.dataset:
+    raise ValueError("--workdir and --dataset are required")
+  if cfg.eval_env:
+    log("note: --seeds trains without in-loop evaluation; evaluate each WORKDIR/seed_<s> after")
+  runs = [cfg.replace(seed=s, seeds=(), eval_env="", workdir=seed_workdir(cfg.workdir, s))
+          for s in seeds]
+  for r in runs:
+    os.makedirs(r.workdir, exist_ok=True)
+  ckpts = [checkpoint.Checkpointer(r.workdir, keep=cfg.keep_ckpts) for r in runs]
+  resume = [c.latest_step() for c in ckpts]
+  if len(set(resume)) != 1:
+    raise ValueError(f"the seed workdirs under {cfg.workdir} are at different steps "
+                     f"{dict(zip(seeds, resume))}; resume them one by one with --seed/--workdir")
+  resume_step = resume[0]
+
+  # ============================================================================ data
+  datas = [load_training_data(r, log) for r in runs]
+  normalizers = []
+  for r, d in zip(runs, datas):
+    if resume_step is None:
+      normalizers.append(d.fit_normalizer(r))
+    else:
+      _, meta = checkpoint.read_meta(os.path.join(r.workdir, "checkpoints"), resume_step)
+      config_lib.check_compatible(meta["config"], r, r.workdir)
+      normalizers.append(Normalizer.from_dict(meta["normalizer"]))
+  obs_dim, action_dim = datas[0].obs_all.shape[-1], datas[0].act_all.shape[-1]
+  n_windows = np.array([len(d.train_windows) for d in datas], np.int32)
+  pad = int(n_windows.max())
+  windows = np.stack([np.concatenate([d.train_windows, np.repeat(d.train_windows[:1],
+                                                                 pad - len(d.train_windows), 0)])
+                      for d in datas]).astype(np.int32)
+  data = {"obs": np.stack([n.normalize("obs", d.obs_all) for n, d in zip(normalizers, datas)]),
+          "action": np.stack([n.normalize("action", d.act_all)
+                              for n, d in zip(normalizers, datas)])}
+  data, windows, n_windows = jax.device_put((data, windows, n_windows))
+
+  # ============================================================================ model
+  # The loss sees normalised data only, so one policy (seed 0's normaliser) serves every seed.
+  policy = policy_lib.make_policy(cfg, normalizers[0], obs_dim, action_dim)
+  opt_cfg, ema_cfg = state_lib.optim_configs(cfg)
+  tx, lr_fn = optim.make_optimizer(opt_cfg), optim.lr_schedule(opt_cfg)
+  keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+  init_all = jax.vmap(lambda k: state_lib.init_state(policy, cfg, k, obs_dim))
+  abstract_one = jax.eval_shape(lambda: state_lib.init_state(policy, cfg, keys[0], obs_dim))
+  n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract_one.params))
+  if resume_step is None:
+    state = jax.jit(init_all)(keys)
+  else:
+    parts = [checkpoint.restore_state(os.path.join(r.workdir, "checkpoints"), abstract_one,
+                                      resume_step)[1] for r in runs]
+    state = jax.tree.map(lambda *xs: jnp.stack(xs), *parts)
+    log(f"resumed {len(seeds)} seeds from {cfg.workdir} at step {resume_step}")
+  metas = [dict(config=r.to_dict(), normalizer=n.to_dict(), obs_dim=int(obs_dim),
+                action_dim=int(action_dim), n_params=n_params,
+                dataset=os.path.abspath(cfg.dataset),
+                dataset_meta={k: v for k, v in d.store.meta.items() if k != "per_episode"},
+                n_train_episodes=int(len(d.train_eps)), n_val_episodes=int(len(d.val_eps)),
+                trained_with_seeds=seeds)
+           for r, n, d in zip(runs, normalizers, datas)]
+  for r in runs:
+    with open(os.path.join(r.workdir, "config.json"), "w") as f:
+      json.dump(r.to_dict(), f, indent=1, sort_keys=True)
+
+  # ============================================================================ step
+  one_step = step_lib.make_train_step(policy, tx, ema_cfg, lr_fn, cfg.batch_size, cfg.n_obs,
+                                      cfg.horizon)
+  train_step = jax.jit(jax.vmap(one_step), donate_argnums=0)
+
+  # ============================================================================ loop
+  start = int(np.asarray(state.step)[0])
+  log(f"training {len(seeds)} seeds {seeds} of {policy.kind}/{cfg.net} ({n_params:,} params "
+      f"each) in one program, steps {start}->{cfg.num_steps}")
+  stop = _StopRequest(time.time() + cfg.time_limit if cfg.time_limit > 0 else None)
+  pending, finals = [], [dict(step=start) for _ in seeds]
+  try:
+    for step in range(start, cfg.num_steps):
+      state, m = train_step(state, data, windows, n_windows)
+      pending.append(m["loss"])
+      done = step + 1
+      preempted = (stop_at is not None and done >= stop_at) or stop.requested()
+      at_log = done % cfg.log_every == 0 or done == cfg.num_steps
+      at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted
+      if not (at_log or at_ckpt):
+        continue
+      losses = np.asarray(jax.device_get(pending), np.float64)   # [steps, seeds]
+      pending = []
+      bad = ~np.all(np.isfinite(losses), axis=0)
+      if bad.any():
+        raise TrainingError(f"loss became non-finite by step {done} for seeds "
+                            f"{[s for s, b in zip(seeds, bad) if b]}; lower --lr or check data")
+      lr = float(lr_fn(done - 1))
+      finals = [dict(step=done, loss=float(losses[:, i].mean()), lr=lr)
+                for i in range(len(seeds))]
+      if at_log:
+        log(f"step {done}/{cfg.num_steps} loss per seed "
+            + " ".join(f"{s}:{f['loss']:.4f}" for s, f in zip(seeds, finals)))
+      if at_ckpt:
+        host = jax.device_get(state)
+        for i, (c, meta) in enumerate(zip(ckpts, metas)):
+          one = jax.tree.map(lambda x: x[i], host)
+          c.save(done, one, dict(meta, step=done, metrics=finals[i]))
+      if preempted:
+        if done < cfg.num_steps and stop.reason:
+          log(f"stopped at step {done} ({stop.reason}); checkpoints saved, rerun to resume")
+          for f in finals:
+            f["stopped"] = stop.reason
+        break
+  finally:
+    stop.restore()
+    for c in ckpts:
+      c.close()
+  for f in finals:
+    f["n_params"] = n_params
+  with open(os.path.join(cfg.workdir, "seeds.json"), "w") as f:
+    json.dump({"seeds": seeds, "workdirs": [r.workdir for r in runs], "final": finals}, f,
+              indent=1)
+  return finals

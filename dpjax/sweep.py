@@ -1,0 +1,239 @@
+"""Evaluation-time sweeps of one trained checkpoint: sampler x inference steps x action horizon.
+
+    python -m dpjax.sweep --checkpoint=runs/pusht --env=pusht --episodes=500 \\
+        --num_inference_steps=1,2,4,8,16,100 --samplers=ddim,ddpm --n_action=8 [--out=DIR]
+
+None of these settings shapes the network, so every point reuses the trained parameters; no
+retraining. Each point is one batched evaluation of all episodes (dpjax.eval.Evaluator) with the
+same --seed, hence the same reset states and noise keys: points are paired, and differences
+between them are the setting's, not the episodes'. Each point also records its inference latency:
+one action chunk at batch 1, the median over a few calls after compilation (dpjax.latency).
+
+Writes OUT/sweep.json (default OUT: CHECKPOINT/sweep)
+    {"checkpoint", "step", "env", "episodes", "seed", "steps" (control steps per episode),
+     "eta", "num_train_timesteps", "use_ema", "device",
+     "points": [{"sampler", "num_inference_steps", "n_action", "summary": {...},
+                 "latency_ms", "compile_s", "latency_compile_s"}]}
+rewritten atomically after EACH point, so an interrupted sweep keeps what it measured, and a
+rerun with the same OUT skips the points already there (it refuses a file written for another
+checkpoint or checkpoint step, env, episode count, seed, episode length or device). Ends with
+a Markdown table.
+
+Samplers (dpjax.diffusion.sample, diffusers' 'leading' spacing with steps_offset 0: step ratio
+T // n, timesteps (n-1)*(T//n), ..., 0, where T = the checkpoint's num_train_timesteps; so the
+chain starts at (n-1)*(T//n) (T - T//n when n divides T), not T - 1 unless n == T, and n = 1 is
+a single denoiser call at t = 0 on pure noise):
+  ddim  deterministic for eta = 0 (the checkpoint's eta is kept); any 1 <= n <= T.
+  ddpm  with n < T this is strided ancestral DDPM as diffusers' DDPMScheduler does it: each step
+        jumps t -> t - T//n with the posterior q(x_prev | x_t, x0) of that jump (fixed_small
+        variance), not Ho et al.'s one-step chain. It is supported, not refused: the denoiser
+        is queried only at trained timesteps, but the injected noise is the coarse chain's, and
+        few-step DDPM is expected to degrade well before DDIM does. n == T is Ho et al.'s
+        sampler; n == 1 equals DDIM-1 exactly (no noise is added at t = 0).
+Refused (error, exit 1): n outside [1, T], unknown samplers, n_action that the policy's chunk
+cannot execute (n_action > horizon - n_obs + 1), and non-diffusion (BC) checkpoints.
+"""
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+
+from absl import app, flags
+
+FLAGS = flags.FLAGS
+
+
+def define_flags():
+  """The CLI flags; defined only when run as a program, so importing this module is free."""
+  flags.DEFINE_string("checkpoint", None, "run workdir (best/ used if present) or checkpoint dir")
+  flags.DEFINE_string("env", "", "env to evaluate in (default: the training dataset's env)")
+  flags.DEFINE_integer("episodes", 500, "episodes per point, all run in one batch")
+  flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)")
+  flags.DEFINE_integer("seed", 100_000, "seed of the reset states and noise, shared by all points")
+  flags.DEFINE_list("num_inference_steps", [], "denoising steps to sweep (default: checkpoint's)")
+  flags.DEFINE_list("samplers", [], "samplers to sweep: ddim, ddpm (default: checkpoint's)")
+  flags.DEFINE_list("n_action", [], "executed actions per replan to sweep (default: checkpoint's)")
+  flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
+  flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls per point")
+  flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/sweep)")
+
+
+class SweepError(ValueError):
+  """A sweep that cannot run as asked (bad settings, or an OUT written for another sweep)."""
+
+
+def point_key(p: dict) -> tuple:
+  return (p["sampler"], int(p["num_inference_steps"]), int(p["n_action"]))
+
+
+def plan(policy, steps, samplers, n_actions) -> list[tuple[str, int, int]]:
+  """The (sampler, steps, n_action) points, every one checked before any evaluation runs."""
+  from dpjax import diffusion, policy as policy_lib
+  if policy.kind != "diffusion":
+    raise SweepError(f"the checkpoint holds a {policy.kind!r} policy: it has no sampler or "
+                     f"inference steps to sweep (use python -m dpjax.eval --n_action=...)")
+  total = policy.schedule.num_train_timesteps
+  steps = [int(s) for s in (steps or [policy.num_inference_steps])]
+  samplers = list(samplers or [policy.sampler])
+  n_actions = [int(n) for n in (n_actions or [policy.chunk.n_action])]
+  for s in steps:
+    if not 1 <= s <= total:
+      raise SweepError(f"num_inference_steps={s} is not in [1, num_train_timesteps={total}] "
+                       f"of this checkpoint")
+  for m in samplers:
+    if m not in diffusion.METHODS:
+      raise SweepError(f"unknown sampler {m!r}; use one of {list(diffusion.METHODS)}")
+  c = policy.chunk
+  for n in n_actions:
+    try:
+      policy_lib.with_n_action(policy, n)
+    except ValueError as e:
+      raise SweepError(f"n_action={n} does not fit this checkpoint (n_obs={c.n_obs}, "
+                       f"horizon={c.horizon}: n_action must be in [1, "
+                       f"{c.horizon - c.n_obs + 1}]): {e}") from e
+  points = [(m, s, n) for m in samplers for n in n_actions for s in steps]
+  if len(set(points)) != len(points):
+    raise SweepError("repeated values in the sweep lists")
+  return points
+
+
+def write_json_atomic(path: str, obj) -> None:
+  """Write JSON so that readers (and a crash) see either the old file or the new one, never half."""
+  d = os.path.dirname(os.path.abspath(path))
+  fd, tmp = tempfile.mkstemp(dir=d, prefix=".sweep.", suffix=".tmp")
+  try:
+    with os.fdopen(fd, "w") as f:
+      json.dump(obj, f, indent=1)
+      f.flush()
+      os.fsync(f.fileno())
+    os.replace(tmp, path)
+  except BaseException:
+    if os.path.exists(tmp):
+      os.remove(tmp)
+    raise
+
+
+def _resume(path: str, header: dict) -> list[dict]:
+  """Points already measured in `path` for the same sweep header ([] if there is no file)."""
+  if not os.path.exists(path):
+    return []
+  try:
+    with open(path) as f:
+      old = json.load(f)
+  except (OSError, ValueError) as e:
+    raise SweepError(f"{path} exists but cannot be read ({e}); remove it or use another --out")
+  diffs = [f"{k}: file {old.get(k)!r} vs now {v!r}" for k, v in header.items()
+           if old.get(k) != v]
+  if diffs:
+    raise SweepError(f"{path} was written for another sweep:\n  " + "\n  ".join(diffs)
+                     + "\nuse another --out")
+  return list(old.get("points", []))
+
+
+def sweep(checkpoint: str, env, episodes: int, steps, samplers, n_actions, seed: int,
+          out: str, log=print, *, episode_steps: int | None = None, use_ema: bool = True,
+          latency_iters: int = 5) -> dict:
+  """Run (or resume) a sweep; returns the sweep.json content. See the module docstring.
+
+  `env` is a registered env name ('' = the training dataset's env); `steps`, `samplers` and
+  `n_actions` are lists (empty = the checkpoint's own value); `episode_steps` caps each episode's
+  control steps (None = the env's cap).
+  """
+  import jax
+  import envs
+  from dpjax import checkpoint as ckpt_lib, latency, policy as policy_lib, rollout as rollout_lib
+  from dpjax.eval import Evaluator
+  policy, params, meta = policy_lib.load(checkpoint, use_ema=use_ema)
+  points = plan(policy, steps, samplers, n_actions)
+  env_name = env or meta.get("dataset_meta", {}).get("env") or meta["config"].get("eval_env")
+  if not env_name:
+    raise SweepError("cannot tell which env to use: pass --env")
+  env_obj = envs.make(env_name)
+  n_steps = int(episode_steps or env_obj.episode_length)
+  os.makedirs(out, exist_ok=True)
+  path = os.path.join(out, "sweep.json")
+  step, _ = ckpt_lib.read_meta(checkpoint)  # a checkpoint trained further is another sweep
+  # Points are comparable only under one header; latencies only on one kind of device.
+  header = dict(checkpoint=ckpt_lib.resolve_dir(checkpoint), step=int(step), env=env_name,
+                episodes=int(episodes), seed=int(seed), steps=n_steps, eta=policy.eta,
+                num_train_timesteps=policy.schedule.num_train_timesteps, use_ema=bool(use_ema),
+                device=str(jax.devices()[0].device_kind))
+  done = _resume(path, header)
+  have = {point_key(p) for p in done}
+  result = dict(header, points=done)
+  for sampler, k, n in points:
+    name = f"{sampler} steps={k} n_action={n}"
+    if (sampler, k, n) in have:
+      log(f"skip {name}: already in {path}")
+      continue
+    pol = policy_lib.with_n_action(policy.with_sampler(sampler, k, policy.eta), n)
+    ev = Evaluator(env_obj, pol, episodes, n_steps, seed)
+    res, elapsed = ev.run_full(params)
+    summary = rollout_lib.summarize(res)
+    summary.update(sampler=sampler, num_inference_steps=k, n_action=n, run_s=elapsed,
+                   compile_s=ev.compile_s)
+    lat = latency.chunk_latency(pol, params, latency_iters, seed)
+    point = dict(sampler=sampler, num_inference_steps=k, n_action=n, summary=summary,
+                 latency_ms=lat["latency_ms"], compile_s=ev.compile_s,
+                 latency_compile_s=lat["latency_compile_s"])
+    result["points"].append(point)
+    write_json_atomic(path, result)
+    log(f"eval {name}: success {summary['success_rate']:.3f}, score "
+        f"{summary['mean_score']:.3f}, {lat['latency_ms']:.2f} ms/chunk "
+        f"(compile {ev.compile_s:.1f} s, run {elapsed:.1f} s)")
+  return result
+
+
+def format_table(points: list[dict]) -> str:
+  """A Markdown table, one row per point."""
+  cols = [("sampler", "sampler"), ("num_inference_steps", "steps"), ("n_action", "n_action"),
+          ("success_rate", "success"), ("mean_max_coverage", "mean max coverage"),
+          ("mean_score", "mean max score"), ("smoothness", "smoothness"),
+          ("latency_ms", "chunk ms"), ("run_s", "eval s"), ("compile_s", "compile s")]
+  rows = [dict(p["summary"], **{k: p[k] for k in ("sampler", "num_inference_steps", "n_action",
+                                                  "latency_ms")}) for p in points]
+  cols = [c for c in cols if any(c[0] in r for r in rows)]
+  lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
+  for r in rows:
+    cells = [f"{r[k]:.3f}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k, _ in cols]
+    lines.append("| " + " | ".join(cells) + " |")
+  return "\n".join(lines)
+
+
+def _ints(values, name):
+  try:
+    return [int(v) for v in values]
+  except ValueError:
+    raise SweepError(f"--{name} must be a comma-separated list of integers, got {values}")
+
+
+def main(argv):
+  if len(argv) > 1:
+    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from dpjax.config import quiet_libraries
+  quiet_libraries()
+  from dpjax import checkpoint
+  try:
+    if not FLAGS.checkpoint:
+      raise SweepError("--checkpoint is required")
+    if FLAGS.episodes < 1:
+      raise SweepError(f"--episodes must be >= 1, got {FLAGS.episodes}")
+    out = FLAGS.out or os.path.join(checkpoint.resolve_dir(FLAGS.checkpoint), "..", "sweep")
+    out = os.path.abspath(out)
+    wanted = (_ints(FLAGS.num_inference_steps, "num_inference_steps"), FLAGS.samplers,
+              _ints(FLAGS.n_action, "n_action"))
+    result = sweep(FLAGS.checkpoint, FLAGS.env, FLAGS.episodes, *wanted, FLAGS.seed, out,
+                   episode_steps=FLAGS.steps or None, use_ema=not FLAGS.no_ema,
+                   latency_iters=FLAGS.latency_iters)
+  except (ValueError, checkpoint.CheckpointError) as e:
+    print(f"error: {e}", file=sys.stderr)
+    sys.exit(1)
+  print(format_table(result["points"]))
+  print(f"wrote {out}/sweep.json")
+
+
+if __name__ == "__main__":
+  define_flags()
+  app.run(main)

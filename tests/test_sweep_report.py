@@ -1,0 +1,374 @@
+"""Evaluation-time sweeps (dpjax.sweep) and grid / sweep reports (dpjax.report).
+
+The sweep runs on a tiny untrained diffusion checkpoint in a toy 2-D reaching env registered here:
+Push-T's MJX physics costs ~15 s of CPU compilation per sweep point, which is the cost of the
+physics, not of the sweep. The report runs on synthetic grid and sweep directories whose numbers
+are known, so means, stds, "best setting" and missing runs are checked against hand computations.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conftest import ROOT, tiny_config
+
+TOY = "_sweep_toy"
+T_TRAIN = 8          # num_train_timesteps of the tiny checkpoint
+PNG = b"\x89PNG\r\n\x1a\n"
+NOT_METRICS = {"run_s", "compile_s", "seconds", "sampler"}
+
+
+@dataclasses.dataclass(frozen=True)
+class ToyConfig:
+  episode_length: int = 12
+
+
+class ToyEnv:
+  """x' = x + 0.1 clip(a, -1, 1) from a random start in [-1, 1]^2; coverage = 1 - |x|."""
+
+  action_size = 2
+  score_metric = "reward"
+  control_dt = 0.1
+
+  def __init__(self, cfg):
+    self.episode_length = cfg.episode_length
+    self.observation_shapes = {"state": (2,)}
+
+  @property
+  def action_low(self):
+    import jax.numpy as jnp
+    return -jnp.ones(2, jnp.float32)
+
+  @property
+  def action_high(self):
+    import jax.numpy as jnp
+    return jnp.ones(2, jnp.float32)
+
+  def _state(self, x, step):
+    import jax.numpy as jnp
+    from envs.base import State
+    dist = jnp.linalg.norm(x)
+    cov = jnp.clip(1.0 - dist, 0.0, 1.0)
+    metrics = {"coverage": cov, "reward": cov, "success": (dist < 0.3).astype(jnp.float32)}
+    return State(pipeline_state=x, obs={"state": x}, reward=cov,
+                 done=step >= self.episode_length, metrics=metrics, info={"step": step})
+
+  def reset(self, rng):
+    import jax
+    import jax.numpy as jnp
+    return self._state(jax.random.uniform(rng, (2,), jnp.float32, -1.0, 1.0), jnp.int32(0))
+
+  def reset_to_state(self, vec):
+    import jax.numpy as jnp
+    return self._state(jnp.asarray(vec, jnp.float32), jnp.int32(0))
+
+  def state_vector(self, state):
+    return state.pipeline_state
+
+  def step(self, state, action):
+    import jax.numpy as jnp
+    x = state.pipeline_state + 0.1 * jnp.clip(action, -1.0, 1.0)
+    return self._state(x, state.info["step"] + 1)
+
+
+def _register_toy():
+  import envs
+  envs.register(TOY, ToyEnv, default_config=ToyConfig)
+
+
+def _quiet(*a, **k):
+  pass
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+  """A tiny untrained diffusion checkpoint (what a sweep does is independent of training)."""
+  import jax
+  from dpjax import checkpoint, policy as policy_lib, state as state_lib
+  from dpjax.data.normalize import Normalizer
+  _register_toy()
+  workdir = str(tmp_path_factory.mktemp("sweep") / "run")
+  cfg = tiny_config(workdir=workdir, obs_keys=("state",), n_obs=2, n_action=4, horizon=8,
+                    down_dims=(8, 16), step_embed_dim=8, n_groups=4, kernel_size=3,
+                    num_train_timesteps=T_TRAIN, num_inference_steps=2, sampler="ddim")
+  rng = np.random.default_rng(0)
+  norm = Normalizer.fit({"obs": rng.uniform(-1, 1, (64, 2)), "action": rng.uniform(-1, 1, (64, 2))},
+                        {"obs": "limits", "action": "limits"})
+  policy = policy_lib.make_policy(cfg, norm, 2, 2)
+  # Random leaves of the right shapes: compiling the real initialiser costs ~10 s of CPU.
+  abstract = jax.eval_shape(lambda: state_lib.init_state(policy, cfg, jax.random.PRNGKey(0), 2))
+  fill = lambda a: (rng.normal(0.0, 0.3, a.shape) if np.issubdtype(a.dtype, np.floating)
+                    else np.zeros(a.shape)).astype(a.dtype)
+  state = jax.tree.map(fill, abstract)
+  meta = dict(config=cfg.to_dict(), normalizer=norm.to_dict(), obs_dim=2, action_dim=2,
+              dataset_meta={"env": TOY})
+  ck = checkpoint.Checkpointer(workdir)
+  ck.save(0, state, meta)
+  ck.close()
+  return workdir
+
+
+def _metrics(summary):
+  return {k: v for k, v in summary.items() if k not in NOT_METRICS}
+
+
+def test_sweep_plan_is_the_product_of_the_lists(ckpt):
+  from dpjax import policy as policy_lib, sweep as sweep_lib
+  policy, _, _ = policy_lib.load(ckpt)
+  points = sweep_lib.plan(policy, [1, 8], ["ddim", "ddpm"], [2, 4])
+  assert sorted(points) == sorted((m, k, n) for m in ("ddim", "ddpm") for k in (1, 8)
+                                  for n in (2, 4))
+  assert sweep_lib.plan(policy, [], [], []) == [("ddim", 2, 4)]  # the checkpoint's own setting
+
+
+def test_sweep_paired_points_resume_and_skip(ckpt, tmp_path):
+  from dpjax import sweep as sweep_lib
+  out = str(tmp_path / "sw")
+  logs = []
+  first = sweep_lib.sweep(ckpt, TOY, 16, [1], ["ddim", "ddpm"], [4], 7, out, log=logs.append,
+                          latency_iters=2)
+  assert [line.split(":")[0] for line in logs] == ["eval ddim steps=1 n_action=4",
+                                                   "eval ddpm steps=1 n_action=4"]
+  with open(os.path.join(out, "sweep.json")) as f:
+    on_disk = json.load(f)
+  assert on_disk["points"] == json.loads(json.dumps(first["points"]))
+  assert (on_disk["env"], on_disk["episodes"], on_disk["seed"]) == (TOY, 16, 7)
+  ddim1, ddpm1 = on_disk["points"]
+  for p in on_disk["points"]:
+    assert p["summary"]["n_episodes"] == 16
+    assert math.isfinite(p["latency_ms"]) and p["latency_ms"] > 0 and p["compile_s"] > 0
+  # One denoising step is x0 = the model's prediction for both samplers (DDPM adds no noise at
+  # t = 0), so with the SAME reset states and noise keys the two points agree exactly: this holds
+  # only because the points are paired.
+  assert _metrics(ddim1["summary"]) == _metrics(ddpm1["summary"])
+
+  # A wider request (an interrupted sweep rerun) measures only the new points; old entries stay.
+  logs = []
+  second = sweep_lib.sweep(ckpt, TOY, 16, [1, T_TRAIN], ["ddim", "ddpm"], [4], 7, out,
+                           log=logs.append, latency_iters=2)
+  assert [line.split(":")[0] for line in logs] == [
+      "skip ddim steps=1 n_action=4", f"eval ddim steps={T_TRAIN} n_action=4",
+      "skip ddpm steps=1 n_action=4", f"eval ddpm steps={T_TRAIN} n_action=4"]
+  with open(os.path.join(out, "sweep.json")) as f:
+    on_disk2 = json.load(f)
+  assert on_disk2["points"][:2] == on_disk["points"]
+  by = {sweep_lib.point_key(p): p for p in on_disk2["points"]}
+  assert sorted(by) == sorted((m, k, 4) for m in ("ddim", "ddpm") for k in (1, T_TRAIN))
+  # With all T steps DDPM injects noise that DDIM (eta = 0) does not: the sampler was applied.
+  assert (_metrics(by[("ddim", T_TRAIN, 4)]["summary"])
+          != _metrics(by[("ddpm", T_TRAIN, 4)]["summary"]))
+  table = sweep_lib.format_table(second["points"])
+  assert table.count("\n") == 1 + 4 and f"| ddpm | {T_TRAIN} | 4 |" in table
+
+  # The same request again runs nothing and leaves the file as it was.
+  logs = []
+  sweep_lib.sweep(ckpt, TOY, 16, [1, T_TRAIN], ["ddim", "ddpm"], [4], 7, out, log=logs.append)
+  assert len(logs) == 4 and all(line.startswith("skip ") for line in logs)
+  with open(os.path.join(out, "sweep.json")) as f:
+    assert json.load(f) == on_disk2
+
+  # Another seed into the same OUT would mix unpaired points: refused.
+  with pytest.raises(sweep_lib.SweepError, match="seed"):
+    sweep_lib.sweep(ckpt, TOY, 16, [1], ["ddim"], [4], 8, out, log=_quiet)
+
+
+@pytest.mark.parametrize("steps,samplers,n_actions,match", [
+    ([T_TRAIN + 1], ["ddim"], [4], r"num_inference_steps=9 is not in \[1, num_train_timesteps=8\]"),
+    ([0], ["ddim"], [4], "num_inference_steps=0"),
+    ([2], ["dpm"], [4], "unknown sampler 'dpm'"),
+    ([2], ["ddim"], [8], r"n_action=8 does not fit .* must be in \[1, 7\]"),
+])
+def test_sweep_refuses_bad_settings_before_evaluating(ckpt, tmp_path, steps, samplers, n_actions,
+                                                      match):
+  from dpjax import sweep as sweep_lib
+  out = tmp_path / "sw"
+  with pytest.raises(sweep_lib.SweepError, match=match):
+    sweep_lib.sweep(ckpt, TOY, 4, steps, samplers, n_actions, 0, str(out), log=_quiet)
+  assert not (out / "sweep.json").exists()
+
+
+def test_sweep_cli_error_and_exit_code(ckpt, tmp_path):
+  r = subprocess.run([sys.executable, "-m", "dpjax.sweep", f"--checkpoint={ckpt}",
+                      f"--env={TOY}", "--num_inference_steps=2,100", f"--out={tmp_path}"],
+                     cwd=ROOT, capture_output=True, text=True, timeout=300,
+                     env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"))
+  assert r.returncode == 1
+  assert "error: num_inference_steps=100 is not in [1, num_train_timesteps=8]" in r.stderr
+  assert not (tmp_path / "sweep.json").exists()
+
+
+# Runs a module's absl main with the toy env registered: python -c LAUNCH MODULE --flags...
+LAUNCH = ("import sys; sys.path.insert(0, 'tests'); import test_sweep_report as t; "
+          "t._register_toy(); import importlib; from absl import app; "
+          "m = importlib.import_module(sys.argv.pop(1)); m.define_flags(); app.run(m.main)")
+
+
+def test_eval_cli_reports_chunk_latency(ckpt, tmp_path):
+  r = subprocess.run([sys.executable, "-c", LAUNCH, "dpjax.eval", f"--checkpoint={ckpt}",
+                      "--episodes=4", "--strip_episodes=0", "--latency_iters=2",
+                      f"--out={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                     env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  with open(tmp_path / "eval.json") as f:
+    summary = json.load(f)["summary"]
+  assert summary["env"] == TOY and summary["n_episodes"] == 4
+  assert math.isfinite(summary["latency_ms"]) and 0 < summary["latency_ms"] < 10_000
+  assert "chunk ms" in r.stdout
+
+
+# ============================================================================ reports
+# Synthetic grid: success / coverage / smoothness per (num_inference_steps, n_action) over seeds.
+SUCCESS = {(2, 4): [0.2, 0.4, 0.6], (2, 8): [0.1, 0.1, 0.4], (8, 4): [0.5, 0.7, 0.9],
+           (8, 8): [0.6, 0.7, None]}           # None: that run has no results
+COVERAGE = {(2, 4): [0.5, 0.5, 0.5], (2, 8): [0.9, 0.8, 0.7], (8, 4): [0.6, 0.6, 0.6],
+            (8, 8): [0.7, 0.7, None]}
+SMOOTH = {(2, 4): [3.0, 3.0, 3.0], (2, 8): [2.0, 4.0, 6.0], (8, 4): [5.0, 5.0, 5.0],
+          (8, 8): [1.0, 2.0, None]}
+LATENCY = {8: [10.0, 12.0, 14.0]}            # in the eval summaries of the k = 8 runs only
+SWEEP_LATENCY = 3.5                          # from a sweep.json beside the (2, 4) runs
+
+
+def _write_json(path, obj):
+  os.makedirs(os.path.dirname(path), exist_ok=True)
+  with open(path, "w") as f:
+    json.dump(obj, f)
+
+
+def _make_grid(root):
+  runs = []
+  for (k, n), values in SUCCESS.items():
+    for seed, v in enumerate(values):
+      name = f"k{k}_n{n}_s{seed}"
+      workdir = os.path.join(root, "runs", name)
+      eval_dir = os.path.join("runs", name, "eval")  # relative to the grid dir
+      runs.append(dict(name=name, overrides={"num_inference_steps": k, "n_action": n,
+                                             "seed": seed},
+                       workdir=workdir, eval_dir=eval_dir, status="done"))
+      if v is None:
+        continue
+      summary = dict(success_rate=v, mean_max_coverage=COVERAGE[(k, n)][seed],
+                     smoothness=SMOOTH[(k, n)][seed], sampler="ddim", num_inference_steps=k,
+                     n_action=n)
+      if k in LATENCY:
+        summary["latency_ms"] = LATENCY[k][seed]
+      _write_json(os.path.join(root, eval_dir, "eval.json"), {"summary": summary, "episodes": {}})
+      if (k, n) == (2, 4):
+        _write_json(os.path.join(workdir, "sweep", "sweep.json"), {"points": [
+            dict(sampler="ddim", num_inference_steps=2, n_action=8, latency_ms=99.0, summary={}),
+            dict(sampler="ddim", num_inference_steps=2, n_action=4, latency_ms=SWEEP_LATENCY,
+                 summary={})]})
+  _write_json(os.path.join(root, "manifest.json"), dict(
+      name="toygrid", spec={"base": "experiments/x.flags"},
+      axes={"num_inference_steps": [2, 8], "n_action": [4, 8], "seed": [0, 1, 2]}, runs=runs))
+  return root
+
+
+def _csv_rows(path):
+  with open(path) as f:
+    return {(r["num_inference_steps"], r["n_action"]): r for r in csv.DictReader(f)}
+
+
+def test_grid_report_means_stds_best_and_missing(tmp_path):
+  from dpjax import report
+  grid = _make_grid(str(tmp_path / "grid"))
+  table = report.report(grid)
+  out = os.path.join(grid, "report")
+  rows = _csv_rows(os.path.join(out, "report.csv"))
+  assert sorted(rows) == [("2", "4"), ("2", "8"), ("8", "4"), ("8", "8")]
+  for (k, n), values in SUCCESS.items():
+    r = rows[(str(k), str(n))]
+    have = [i for i, v in enumerate(values) if v is not None]
+    assert int(r["n_seeds"]) == len(have) and int(r["n_missing"]) == 3 - len(have)
+    for key, src in [("success_rate", SUCCESS), ("mean_max_coverage", COVERAGE),
+                     ("smoothness", SMOOTH)]:
+      vals = [src[(k, n)][i] for i in have]
+      assert float(r[f"{key}_mean"]) == pytest.approx(np.mean(vals), abs=1e-12)
+      assert float(r[f"{key}_std"]) == pytest.approx(np.std(vals, ddof=1), abs=1e-12)  # ddof=1
+  # Hand-computed: (2, 8) success 0.1, 0.1, 0.4 -> mean 0.2, sample std sqrt(0.03).
+  assert float(rows[("2", "8")]["success_rate_std"]) == pytest.approx(math.sqrt(0.03), abs=1e-12)
+  # Latency: from the eval summaries (k = 8), from the sweep beside the run (2, 4), else none.
+  assert float(rows[("8", "4")]["latency_ms_mean"]) == pytest.approx(12.0)
+  assert float(rows[("8", "4")]["latency_ms_std"]) == pytest.approx(2.0)
+  assert float(rows[("8", "8")]["latency_ms_mean"]) == pytest.approx(11.0)
+  assert float(rows[("2", "4")]["latency_ms_mean"]) == pytest.approx(SWEEP_LATENCY)
+  assert rows[("2", "8")]["latency_ms_mean"] == "" and rows[("2", "8")]["latency_ms_std"] == ""
+
+  with open(os.path.join(out, "report.md")) as f:
+    md = f.read()
+  assert table in md and "| 8 | 4 | 3 | 0.700 ± 0.200 |" in table
+  assert "| 2 | 8 | 3 | 0.200 ± 0.173 | 0.800 ± 0.100 | 4.000 ± 2.000 | — |" in table
+  assert ("- best success (highest): num_inference_steps=8, n_action=4: 0.700 ± 0.200 (3 seeds)"
+          in md)
+  assert ("- best mean max coverage (highest): num_inference_steps=2, n_action=8: 0.800 ± 0.100"
+          in md)
+  assert "- best smoothness (lowest): num_inference_steps=8, n_action=8: 1.500 ± 0.707" in md
+  assert "- best chunk ms (lowest): num_inference_steps=2, n_action=4: 3.500" in md
+  assert "## Missing runs (1 of 12)" in md and "- k8_n8_s2: no " in md
+
+  # Marginal over n_action, per seed first; seed 2 of k = 8 has only the n_action = 4 run.
+  marg = {v: (m, s, n) for v, m, s, n in report.marginal(report.load_grid(grid),
+                                                         "num_inference_steps")}
+  per_seed = {2: [0.15, 0.25, 0.5], 8: [0.55, 0.7, 0.9]}
+  for k, seed_means in per_seed.items():
+    assert marg[k][0] == pytest.approx(np.mean(seed_means), abs=1e-12)
+    assert marg[k][1] == pytest.approx(np.std(seed_means, ddof=1), abs=1e-12)
+    assert marg[k][2] == 3
+  for name in ("success_vs_num_inference_steps.png", "success_vs_n_action.png"):
+    with open(os.path.join(out, name), "rb") as f:
+      assert f.read(8) == PNG
+  assert not os.path.exists(os.path.join(out, "success_vs_n_obs.png"))  # not a swept axis
+
+
+def _make_sweep(root):
+  points = []
+  for sampler, succ in [("ddim", [0.1, 0.5, 0.6]), ("ddpm", [0.0, 0.2, 0.7])]:
+    for k, s, lat in zip([1, 4, 16], succ, [1.0, 2.0, 6.0]):
+      points.append(dict(sampler=sampler, num_inference_steps=k, n_action=8, latency_ms=lat,
+                         compile_s=1.0, summary=dict(success_rate=s, mean_max_coverage=s + 0.1,
+                                                     smoothness=1.0 + k, mean_score=s)))
+  _write_json(os.path.join(root, "sweep.json"), dict(checkpoint="/x", env="pusht", episodes=10,
+                                                     seed=1, num_train_timesteps=100,
+                                                     points=points))
+  return root
+
+
+def test_sweep_report_table_csv_and_plots(tmp_path):
+  from dpjax import report
+  sweep_dir = _make_sweep(str(tmp_path / "sweep"))
+  out = str(tmp_path / "rep")
+  table = report.report(sweep_dir, out)
+  assert table.count("\n") == 1 + 6
+  assert "| ddpm | 16 | 8 | 0.700 | 0.800 | 17.000 | 6.000 |" in table
+  with open(os.path.join(out, "report.csv")) as f:
+    rows = list(csv.DictReader(f))
+  assert [(r["sampler"], r["num_inference_steps"]) for r in rows][:3] == [
+      ("ddim", "1"), ("ddim", "4"), ("ddim", "16")]
+  assert float(rows[5]["success_rate"]) == 0.7 and float(rows[5]["latency_ms"]) == 6.0
+  with open(os.path.join(out, "report.md")) as f:
+    md = f.read()
+  assert "- best success (highest): sampler=ddpm, num_inference_steps=16, n_action=8: 0.700" in md
+  assert "- best chunk ms (lowest): sampler=ddim, num_inference_steps=1, n_action=8: 1.000" in md
+  for name in ("success_vs_num_inference_steps.png", "latency_vs_num_inference_steps.png"):
+    with open(os.path.join(out, name), "rb") as f:
+      assert f.read(8) == PNG
+
+
+def test_report_cli(tmp_path):
+  grid = _make_grid(str(tmp_path / "grid"))
+  env = dict(os.environ, PYTHONPATH=ROOT)
+  r = subprocess.run([sys.executable, "-m", "dpjax.report", grid, f"--out={tmp_path / 'o'}"],
+                     cwd=ROOT, capture_output=True, text=True, timeout=120, env=env)
+  assert r.returncode == 0, r.stderr[-2000:]
+  assert "| 8 | 4 | 3 | 0.700 ± 0.200 |" in r.stdout
+  assert (tmp_path / "o" / "report.csv").exists()
+  r = subprocess.run([sys.executable, "-m", "dpjax.report", str(tmp_path / "o")], cwd=ROOT,
+                     capture_output=True, text=True, timeout=120, env=env)
+  assert r.returncode == 1 and "error: " in r.stderr and "neither manifest.json" in r.stderr
