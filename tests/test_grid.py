@@ -1,0 +1,447 @@
+"""launch.grid: expansion and validation, the local executor end to end (skip, re-evaluate,
+resume, fail), and the SLURM executor with status and cancel where a SLURM cluster answers
+(`bash launch/slurm_local.sh` starts a one-node one)."""
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+import time
+
+import pytest
+
+from conftest import ROOT, write_random
+from launch import grid
+
+# A 2-level U-Net of ~50k parameters, 2 steps; checkpoints at both steps so that removing the last
+# one leaves exactly what a run killed between them leaves.
+TINY_FLAGS = """--obs_keys=state
+--down_dims=16,32
+--kernel_size=3
+--n_groups=4
+--step_embed_dim=16
+--batch_size=8
+--num_steps=2
+--horizon=8
+--n_action=4
+--n_obs=2
+--ckpt_every=1
+--log_every=1
+--val_ratio=0
+--val_every=0
+--num_train_timesteps=20
+--num_inference_steps=3
+--warmup_steps=1
+"""
+# Push-T rollouts of 4 control steps: enough for an eval.json, cheap to compile and run.
+TINY_EVAL = {"episodes": 2, "flags": {"env": "pusht", "steps": 4, "strip_episodes": 0}}
+
+
+def _tiny(tmp_path, **spec):
+  """A tiny flagfile + dataset (the pusht env's 'state' observation is 5-d, its action 2-d)."""
+  data = str(tmp_path / "data")
+  if not os.path.exists(data):
+    write_random(data, obs_dim=5, act_dim=2)
+  (tmp_path / "tiny.flags").write_text(TINY_FLAGS + f"--dataset={data}\n")
+  out = {"name": "tiny", "base_flagfile": str(tmp_path / "tiny.flags"), "eval": TINY_EVAL}
+  out.update(spec)
+  return out
+
+
+def _write_spec(tmp_path, spec, name="spec.json"):
+  path = tmp_path / name
+  path.write_text(json.dumps(spec))
+  return str(path)
+
+
+@pytest.fixture(scope="session")
+def jax_cache(tmp_path_factory):
+  """One compilation cache for every grid of the session: runs differing only in seed (and the
+  SLURM test's runs) then compile nothing."""
+  return str(tmp_path_factory.mktemp("jax_cache"))
+
+
+def _cli(args, cwd, env=None, timeout=300):
+  e = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+  e.update(env or {})
+  return subprocess.run([sys.executable, "-m", "launch.grid", *args], cwd=cwd, env=e,
+                        capture_output=True, text=True, timeout=timeout)
+
+
+def _fast_env(jax_cache):
+  # XLA:CPU's cheapest optimisation level: these tests time compilation, not the programs.
+  flags = os.environ.get("XLA_FLAGS", "")
+  return {"JAX_COMPILATION_CACHE_DIR": jax_cache, "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+          "XLA_FLAGS": f"{flags} --xla_backend_optimization_level=0 "
+                       f"--xla_llvm_disable_expensive_passes=true".strip()}
+
+
+# ============================================================================ expansion
+def test_cartesian_product_names_dirs_and_commands(tmp_path):
+  spec = _tiny(tmp_path, axes={"n_obs": [1, 2, 4], "n_action": [4, 8], "seed": [0, 1, 2]})
+  runs = grid.expand(spec, str(tmp_path / "G"))
+  assert len(runs) == 18 and len({r.name for r in runs}) == 18
+  assert [r.name for r in runs[:2]] == ["n_obs=1,n_action=4,seed=0", "n_obs=1,n_action=4,seed=1"]
+  run = next(r for r in runs if r.overrides == {"n_obs": 2, "n_action": 8, "seed": 0})
+  assert run.name == "n_obs=2,n_action=8,seed=0"
+  assert run.workdir == str(tmp_path / "G" / "runs" / run.name)
+  assert run.eval_dir == os.path.join(run.workdir, "eval")
+  assert run.num_steps == 2  # from the base flagfile
+  assert run.train_cmd[1:3] == ("-m", "dpjax.train")
+  assert {"--n_obs=2", "--n_action=8", "--seed=0", f"--workdir={run.workdir}"} <= set(run.train_cmd)
+  # Axis values come after the flagfile, so they win (absl: the last occurrence counts).
+  assert run.train_cmd.index("--n_action=8") > run.train_cmd.index(
+      f"--flagfile={tmp_path / 'tiny.flags'}")
+  assert f"--out={run.eval_dir}" in run.eval_cmd and "--episodes=2" in run.eval_cmd
+  assert f"--checkpoint={run.workdir}/checkpoints" in run.eval_cmd
+
+  odd = grid.expand(_tiny(tmp_path, axes={"lr": [1e-3, 1e-5], "down_dims": [[16, 32]],
+                                          "cond_predict_scale": [False], "num_steps": [3]}),
+                    str(tmp_path / "H"))
+  assert odd[0].name == "lr=0.001,down_dims=16-32,cond_predict_scale=false,num_steps=3"
+  assert odd[1].name.startswith("lr=1e-05,")
+  assert {"--down_dims=16,32", "--nocond_predict_scale", "--lr=0.001"} <= set(odd[0].train_cmd)
+  assert odd[0].num_steps == 3
+  assert all(re.fullmatch(r"[A-Za-z0-9._,=+-]+", r.name) for r in runs + odd)
+
+
+def test_coupled_axes_vary_together_and_the_cli_syntax_matches(tmp_path):
+  spec = _tiny(tmp_path, axes={"n_obs": [1, 2], "n_action": [4, 8, 16], "horizon": [8, 16, 20]},
+               coupled=[["n_action", "horizon"]])
+  runs = grid.expand(spec, str(tmp_path / "G"))
+  assert len(runs) == 6
+  assert {(r.overrides["n_action"], r.overrides["horizon"]) for r in runs} == {(4, 8), (8, 16),
+                                                                               (16, 20)}
+  assert runs[0].name == "n_obs=1,n_action=4,horizon=8"
+  axes, coupled = grid.parse_axes("n_obs=1,2 x n_action=4,8,16 + horizon=8,16,20")
+  assert coupled == [["n_action", "horizon"]]
+  cli_runs = grid.expand(_tiny(tmp_path, axes=axes, coupled=coupled), str(tmp_path / "G"))
+  assert [r.name for r in cli_runs] == [r.name for r in runs]
+  assert grid.parse_axes("down_dims=16,32;32,64 x seed=0")[0] == {
+      "down_dims": ["16,32", "32,64"], "seed": ["0"]}
+  with pytest.raises(grid.GridError, match="as many values"):
+    grid.expand(_tiny(tmp_path, axes={"n_action": [4, 8], "horizon": [8]},
+                      coupled=[["n_action", "horizon"]]))
+  with pytest.raises(grid.GridError, match="repeats a value"):
+    grid.expand(_tiny(tmp_path, axes={"seed": [0, 0]}))
+
+
+def test_unknown_flags_are_named_with_close_matches(tmp_path):
+  with pytest.raises(grid.GridError, match=r"unknown flag 'n_ob'.*did you mean n_obs"):
+    grid.expand(_tiny(tmp_path, axes={"n_ob": [1, 2]}))
+  with pytest.raises(grid.GridError, match=r"unknown flag 'learning_rate'"):
+    grid.expand(_tiny(tmp_path, axes={"seed": [0]}, flags={"learning_rate": 1e-3}))
+  with pytest.raises(grid.GridError, match=r"unknown spec keys \['axis'\]"):
+    grid.load_spec(_tiny(tmp_path, axis={"seed": [0]}))
+  with pytest.raises(grid.GridError, match="--workdir cannot be set"):
+    grid.expand(_tiny(tmp_path, axes={"workdir": ["a", "b"]}))
+  # Eval flags are checked against dpjax.eval's own flags.
+  spec = _tiny(tmp_path, axes={"seed": [0]}, eval={"episodes": 2, "flags": {"stepz": 4}})
+  with pytest.raises(grid.GridError, match=r"unknown flag 'stepz'.*did you mean steps"):
+    grid.check_runs(spec, grid.expand(spec))
+
+
+@pytest.mark.parametrize("axis,value,expect", [
+    ("n_obs", "two", "not a valid integer for --n_obs"),
+    ("n_obs", 2.5, "not a valid integer"),
+    ("lr", "fast", "not a valid number for --lr"),
+    ("cond_predict_scale", 1, "not a valid boolean"),
+    ("down_dims", [16, "x"], "not a valid list of int"),
+    ("net", "resnet", "is not one of"),
+])
+def test_value_type_errors(tmp_path, axis, value, expect):
+  with pytest.raises(grid.GridError, match=re.escape(expect)):
+    grid.expand(_tiny(tmp_path, axes={axis: [value]}))
+
+
+def test_combinations_the_trainer_rejects_stop_the_launch_or_are_skipped(tmp_path):
+  spec = _tiny(tmp_path, axes={"n_action": [4, 16], "horizon": [8, 9]})
+  bad = grid.check_runs(spec, grid.expand(spec))
+  # horizon 8 < n_obs - 1 + 16; 9 cannot be halved by the 2-level U-Net.
+  assert set(bad) == {"n_action=4,horizon=9", "n_action=16,horizon=8", "n_action=16,horizon=9"}
+  assert "too short" in bad["n_action=16,horizon=8"]
+  assert "multiple of 2" in bad["n_action=4,horizon=9"]
+  path = _write_spec(tmp_path, spec)
+  with pytest.raises(grid.GridError, match=r"3 of 4 runs would be rejected"):
+    grid.launch(path, str(tmp_path / "G"), dry_run=True, log=lambda *a: None)
+  lines = []
+  assert grid.launch(path, str(tmp_path / "G"), dry_run=True, skip_invalid=True,
+                     log=lines.append) == 0
+  assert any("leaving out 3 invalid runs" in l for l in lines), lines
+  assert any("1 runs" in l and "1 to do" in l for l in lines), lines
+  assert not os.path.exists(tmp_path / "G" / "manifest.json")  # a dry run writes nothing
+
+
+def test_manifest_keys_and_refusal_of_another_spec(tmp_path):
+  g = str(tmp_path / "G")
+  spec = grid.load_spec(_tiny(tmp_path, axes={"seed": [0, 1]}, doc="first"))
+  runs = grid.expand(spec, g)
+  grid.write_manifest(g, spec, runs, {}, False, sys.executable, {}, log=lambda *a: None)
+  with open(os.path.join(g, "manifest.json")) as f:
+    m = json.load(f)
+  assert m["name"] == "tiny" and m["axes"] == {"seed": [0, 1]} and m["spec"] == spec
+  assert [r["name"] for r in m["runs"]] == ["seed=0", "seed=1"]
+  for r, run in zip(m["runs"], runs):
+    assert r["overrides"] == run.overrides and r["workdir"] == run.workdir
+    assert r["eval_dir"] == run.eval_dir and r["train_cmd"] == list(run.train_cmd)
+    assert r["eval_cmdline"].startswith(sys.executable)
+  # The same grid with another doc is the same grid.
+  same = grid.load_spec(dict(spec, doc="edited"))
+  grid.write_manifest(g, same, runs, {}, False, sys.executable, {}, log=lambda *a: None)
+  other = grid.load_spec(_tiny(tmp_path, axes={"seed": [0, 1, 2]}))
+  with pytest.raises(grid.GridError, match=r"another spec \(differs in axes\).*--force"):
+    grid.write_manifest(g, other, grid.expand(other, g), {}, False, sys.executable, {})
+  lines = []
+  grid.write_manifest(g, other, grid.expand(other, g), {}, True, sys.executable, {},
+                      log=lines.append)
+  assert "2 runs kept, 1 new" in lines[0]
+  assert len(grid.load_manifest(g)["runs"]) == 3
+
+
+def test_slurm_script_maps_array_tasks_to_the_runs_left(tmp_path):
+  g = str(tmp_path / "G")
+  spec = grid.load_spec(_tiny(tmp_path, axes={"seed": [0, 1, 2, 3]}))
+  m = grid.write_manifest(g, spec, grid.expand(spec, g), {}, False, sys.executable, {},
+                          log=lambda *a: None)
+  todo = [m["runs"][1], m["runs"][3]]
+  opts = grid.SlurmOptions(partition="gpu", time="1:00:00", gres="gpu:1", cpus_per_task=8,
+                           mem="32G", max_running=1)
+  script = grid.slurm_script(m, todo, opts)
+  for line in ("#SBATCH --array=0-1%1", "#SBATCH --partition=gpu", "#SBATCH --time=1:00:00",
+               "#SBATCH --gres=gpu:1", "#SBATCH --cpus-per-task=8", "#SBATCH --mem=32G",
+               f"#SBATCH --output={g}/logs/slurm-%A_%a.out", "RUNS=(1 3)"):
+    assert line in script.splitlines(), (line, script)
+  # The array index picks the run: run the script's mapping with `exec` replaced by `echo`.
+  shell = script.replace("exec ", "echo ")
+  out = subprocess.run(["bash", "-c", shell], env=dict(os.environ, SLURM_ARRAY_TASK_ID="1"),
+                       capture_output=True, text=True, check=True).stdout
+  assert out.strip().endswith(f"run-task {g} 3"), out
+
+
+@pytest.mark.parametrize("case", ["unknown_axis", "missing_flagfile", "unknown_executor",
+                                  "no_sbatch", "bad_json", "not_a_grid_dir"])
+def test_cli_user_errors_exit_1_without_traceback(tmp_path, case):
+  spec = _tiny(tmp_path, axes={"seed": [0, 1]})
+  args = ["launch", "spec.json", f"--grid_dir={tmp_path / 'G'}"]
+  env = None
+  if case == "unknown_axis":
+    spec["axes"] = {"horizn": [8]}
+    expect = "horizn"
+  elif case == "missing_flagfile":
+    spec["base_flagfile"] = "nope.flags"
+    expect = "nope.flags not found"
+  elif case == "unknown_executor":
+    args.append("--executor=kubernetes")
+    expect = "invalid choice: 'kubernetes'"
+  elif case == "no_sbatch":
+    args.append("--executor=slurm")
+    env = {"PATH": os.path.dirname(sys.executable)}  # python, but no SLURM tools
+    expect = "sbatch not found"
+  elif case == "bad_json":
+    (tmp_path / "bad.json").write_text('{"name": "x", "axes": {')
+    args[1] = "bad.json"
+    expect = "not valid JSON"
+  else:
+    args = ["status", str(tmp_path)]
+    expect = "not a grid directory"
+  _write_spec(tmp_path, spec)
+  r = _cli(args, cwd=str(tmp_path), env=env, timeout=120)
+  assert r.returncode == 1, (r.stdout, r.stderr)
+  assert expect in r.stderr, r.stderr
+  assert "Traceback" not in r.stderr, r.stderr
+
+
+# ============================================================================ local executor
+def _attempts(log_path):
+  """The log's sections, one per attempt (split at the header lines)."""
+  with open(log_path) as f:
+    text = f.read()
+  return [s for s in re.split(r"^===== attempt ", text, flags=re.M) if s.strip()]
+
+
+def test_local_grid_runs_then_skips_reevaluates_and_resumes(tmp_path, jax_cache):
+  spec = _tiny(tmp_path, base_flagfile="tiny.flags", axes={"seed": [0, 1], "lr": [1e-3, 2e-3]})
+  _write_spec(tmp_path, spec)
+  g = tmp_path / "G"
+  env = _fast_env(jax_cache)
+  t0 = time.time()
+  r = _cli(["launch", "spec.json", f"--grid_dir={g}", "--parallel=2"], cwd=str(tmp_path),
+           env=env)
+  assert r.returncode == 0, r.stdout + r.stderr
+  first_s = time.time() - t0
+  m = grid.load_manifest(str(g))
+  names = [run["name"] for run in m["runs"]]
+  assert names == ["seed=0,lr=0.001", "seed=0,lr=0.002", "seed=1,lr=0.001", "seed=1,lr=0.002"]
+  assert os.path.realpath(m["cwd"]) == os.path.realpath(tmp_path) and m["env"]["JAX_COMPILATION_CACHE_DIR"] == str(g / "jax_cache")
+  assert [run["status"] for run in m["runs"]] == ["finished"] * 4
+  for run in m["runs"]:
+    with open(os.path.join(run["eval_dir"], "eval.json")) as f:
+      result = json.load(f)
+    assert len(result["episodes"]["score"]) == 2 and "mean_max_coverage" in result["summary"]
+    assert grid.latest_step(run["workdir"]) == 2
+    (section,) = _attempts(run["log"])
+    assert "train: " in section and "eval: " in section and "finished at step 2" in section
+
+  # 2. Launching again starts nothing: no log grows, no metrics line is written.
+  logs = {run["name"]: open(run["log"]).read() for run in m["runs"]}
+  metrics = {run["name"]: open(os.path.join(run["workdir"], "metrics.jsonl")).read()
+             for run in m["runs"]}
+  r = _cli(["launch", str(g)], cwd=ROOT, env=env)
+  assert r.returncode == 0 and "nothing to do: all 4 runs finished" in r.stdout, r.stdout
+  assert {run["name"]: open(run["log"]).read() for run in m["runs"]} == logs
+
+  # 3. One run loses its evaluation; another is cut back to what a kill between its step-1 and
+  # step-2 checkpoints leaves. Only the first is evaluated; the second resumes, then evaluates.
+  evaluated, resumed = m["runs"][1], m["runs"][2]
+  shutil.rmtree(evaluated["eval_dir"])
+  shutil.rmtree(os.path.join(resumed["workdir"], "checkpoints", "2"))
+  st = {row["name"]: row["status"] for row in grid.grid_status(str(g))}
+  assert st == {names[0]: "finished", names[1]: "trained", names[2]: "partial",
+                names[3]: "finished"}
+  r = _cli(["launch", str(g), "--parallel=2"], cwd=ROOT, env=env)
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert "-> 2 to do" in r.stdout, r.stdout
+  last = _attempts(evaluated["log"])[-1]
+  assert len(_attempts(evaluated["log"])) == 2 and "was trained at step 2/2" in last
+  assert "eval: " in last and "train: " not in last
+  assert open(os.path.join(evaluated["workdir"], "metrics.jsonl")).read() == \
+      metrics[evaluated["name"]]  # no training step was taken
+  last = _attempts(resumed["log"])[-1]
+  assert "was partial at step 1/2" in last and "resumed from" in last and "at step 1" in last
+  assert "eval: " in last
+  for name in (names[0], names[3]):
+    run = m["runs"][names.index(name)]
+    assert open(run["log"]).read() == logs[name]
+  rows = grid.grid_status(str(g))
+  assert [row["status"] for row in rows] == ["finished"] * 4
+  record = grid.read_record(resumed)
+  assert record["attempt"] == 2 and record["state"] == "finished" and record["eval_step"] == 2
+  r = _cli(["status", str(g)], cwd=ROOT)
+  assert r.returncode == 0 and "4 finished" in r.stdout and "| seed=1,lr=0.001 | finished | 2/2" \
+      in r.stdout, r.stdout
+  print(f"first launch {first_s:.0f} s")
+
+
+def test_a_failing_run_is_failed_with_exit_code_and_error(tmp_path):
+  # Episodes of 20 frames cannot fill a 32-step window: the trainer refuses the data (a check the
+  # launcher cannot make without reading the dataset).
+  spec = _tiny(tmp_path, axes={"horizon": [32]}, flags={"n_action": 8})
+  _write_spec(tmp_path, spec)
+  g = tmp_path / "G"
+  r = _cli(["launch", "spec.json", f"--grid_dir={g}"], cwd=str(tmp_path))
+  assert r.returncode == 1, r.stdout + r.stderr
+  assert "failed" in r.stdout and "Traceback" not in r.stderr
+  (row,) = grid.grid_status(str(g))
+  assert row["status"] == "failed" and "train exited 1" in row["detail"], row
+  run = grid.load_manifest(str(g))["runs"][0]
+  record = grid.read_record(run)
+  assert record["state"] == "failed" and record["exit_code"] == 1 and record["stage"] == "train"
+  assert "short" in record["error"] and record["log"] == run["log"]
+  assert os.path.exists(run["log"])
+
+
+# ============================================================================ SLURM
+def _slurm_up() -> bool:
+  if not (shutil.which("sbatch") and shutil.which("sinfo") and shutil.which("squeue")):
+    return False
+  try:
+    r = subprocess.run(["sinfo", "-h", "-o", "%T"], capture_output=True, text=True, timeout=10)
+  except (OSError, subprocess.TimeoutExpired):
+    return False
+  return r.returncode == 0 and any(s.strip("*~#") in ("idle", "mixed", "allocated")
+                                   for s in r.stdout.split())
+
+
+needs_slurm = pytest.mark.skipif(
+    not _slurm_up(), reason="no SLURM cluster answers (sbatch/sinfo); start a one-node one with "
+                            "`bash launch/slurm_local.sh` (root, Debian)")
+
+
+def _job_tasks(job_id) -> list[str]:
+  r = subprocess.run(["squeue", "-h", "-r", "-j", str(job_id), "-o", "%i %T"],
+                     capture_output=True, text=True, timeout=30)
+  return r.stdout.split("\n") if r.returncode == 0 and r.stdout.strip() else []
+
+
+def _wait(predicate, timeout, what):
+  t0 = time.time()
+  while time.time() - t0 < timeout:
+    if predicate():
+      return time.time() - t0
+    time.sleep(1)
+  raise AssertionError(f"timed out after {timeout} s waiting for {what}")
+
+
+@needs_slurm
+def test_slurm_array_runs_the_grid(tmp_path, jax_cache):
+  spec = _tiny(tmp_path, axes={"seed": [0, 1]})
+  _write_spec(tmp_path, spec)
+  g = tmp_path / "G"
+  r = _cli(["launch", "spec.json", f"--grid_dir={g}", "--executor=slurm", "--cpus_per_task=1",
+            "--parallel=2"], cwd=str(tmp_path), env=_fast_env(jax_cache))
+  assert r.returncode == 0 and "submitted SLURM job" in r.stdout, r.stdout + r.stderr
+  (job,) = grid.load_manifest(str(g))["slurm_jobs"]
+  assert job["runs"] == ["seed=0", "seed=1"] and os.path.exists(job["script"])
+  try:
+    _wait(lambda: not _job_tasks(job["job_id"]), 120, f"SLURM job {job['job_id']}")
+  finally:
+    subprocess.run(["scancel", str(job["job_id"])], capture_output=True)
+  r = _cli(["status", str(g), "--json"], cwd=ROOT)
+  rows = json.loads(r.stdout)
+  assert [row["status"] for row in rows] == ["finished", "finished"], rows
+  for i, name in enumerate(job["runs"]):
+    out = g / "logs" / f"slurm-{job['job_id']}_{i}.out"
+    assert out.exists(), sorted(os.listdir(g / "logs"))
+    assert "finished at step 2" in out.read_text()
+    log = (g / "logs" / f"{name}.log").read_text()
+    assert f"slurm job {job['job_id']}_{i}" in log and "eval: exit 0" in log
+    assert (g / "runs" / name / "eval" / "eval.json").exists()
+  # Everything finished: launching again submits nothing.
+  r = _cli(["launch", str(g), "--executor=slurm"], cwd=ROOT)
+  assert r.returncode == 0 and "nothing to do" in r.stdout, r.stdout + r.stderr
+  assert len(grid.load_manifest(str(g))["slurm_jobs"]) == 1
+
+
+@needs_slurm
+def test_slurm_status_and_cancel(tmp_path):
+  # The task sleeps in its prepare step, so it is surely still running when it is cancelled.
+  spec = _tiny(tmp_path, axes={"seed": [0]},
+               prepare=[{"creates": str(tmp_path / "never"), "command": ["sleep", "300"]}])
+  _write_spec(tmp_path, spec)
+  g = tmp_path / "G"
+  r = _cli(["launch", "spec.json", f"--grid_dir={g}", "--executor=slurm", "--cpus_per_task=1"],
+           cwd=str(tmp_path))
+  assert r.returncode == 0, r.stdout + r.stderr
+  job_id = grid.load_manifest(str(g))["slurm_jobs"][0]["job_id"]
+  try:
+    _wait(lambda: "seed=0 | running" in _cli(["status", str(g)], cwd=ROOT).stdout, 60,
+          "the task to run")
+    r = _cli(["status", str(g)], cwd=ROOT)
+    assert f"slurm task {job_id}_0" in r.stdout and f"{job_id} (active)" in r.stdout, r.stdout
+    r = _cli(["launch", str(g), "--executor=slurm"], cwd=ROOT)  # no second copy while it runs
+    assert r.returncode == 1 and "still queued or running" in r.stderr, r.stderr
+    r = _cli(["cancel", str(g)], cwd=ROOT)
+    assert r.returncode == 0 and f"cancelled SLURM job {job_id}" in r.stdout, r.stdout + r.stderr
+    _wait(lambda: not _job_tasks(job_id), 60, f"job {job_id} to leave the queue")
+  finally:
+    subprocess.run(["scancel", str(job_id)], capture_output=True)
+  (row,) = grid.grid_status(str(g))
+  assert row["status"] == "pending" and "stopped (SIGTERM)" in row["detail"], row
+  assert "nothing to cancel" in _cli(["cancel", str(g)], cwd=ROOT).stdout
+
+
+@pytest.mark.parametrize("name,n_runs", [("pusht_horizons", 27), ("pusht_cpu_2x2", 4)])
+def test_shipped_grids_expand_and_pass_the_trainer_checks(tmp_path, name, n_runs):
+  with grid._chdir(ROOT):  # spec paths are relative to the repository root
+    spec = grid.load_spec(f"experiments/grids/{name}.json")
+    runs = grid.expand(spec, str(tmp_path / "G"))
+    assert len(runs) == n_runs and grid.check_runs(spec, runs) == {}
+  assert "python -m launch.grid launch experiments/grids/" in spec["doc"]
+  if name == "pusht_horizons":
+    assert spec["eval"]["episodes"] == 500
+    assert {(r.overrides["n_obs"], r.overrides["n_action"]) for r in runs} == {
+        (o, a) for o in (1, 2, 4) for a in (4, 8, 16)}
+    assert {r.overrides["seed"] for r in runs} == {0, 1, 2}
