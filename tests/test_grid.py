@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import pytest
 
 from conftest import ROOT, write_random
@@ -323,6 +324,20 @@ def test_local_grid_runs_then_skips_reevaluates_and_resumes(tmp_path, jax_cache)
   assert r.returncode == 0 and "4 finished" in r.stdout and "| seed=1,lr=0.001 | finished | 2/2" \
       in r.stdout, r.stdout
   print(f"first launch {first_s:.0f} s")
+
+  # 4. The report over this grid: one row per lr, the mean over both seeds of each run's result.
+  import csv
+  from dpjax import report
+  report.report(str(g))
+  with open(g / "report" / "report.csv") as f:
+    rows = list(csv.DictReader(f))
+  assert len(rows) == 2 and all(int(row["n_seeds"]) == 2 for row in rows), rows
+  for row in rows:
+    runs = [run for run in m["runs"] if float(run["overrides"]["lr"]) == float(row["lr"])]
+    cov = [json.load(open(os.path.join(run["eval_dir"], "eval.json")))["summary"]
+           ["mean_max_coverage"] for run in runs]
+    assert float(row["mean_max_coverage_mean"]) == pytest.approx(np.mean(cov), abs=1e-6)
+  assert os.path.getsize(g / "report" / "report.md") > 0
 
 
 def test_a_failing_run_is_failed_with_exit_code_and_error(tmp_path):
