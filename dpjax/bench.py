@@ -81,7 +81,7 @@ def _train_setup(cfg, batch):
   return step, init, data, jnp.asarray(windows)
 
 
-def _time_steps(compiled, state, args, iters):
+def _time_steps(compiled, state, args, iters, return_state=False):
   """Median seconds per step, after two warm-up steps; the state is donated and carried."""
   import jax
   holder = [state]
@@ -92,7 +92,20 @@ def _time_steps(compiled, state, args, iters):
 
   once()
   once()
-  return _median_time(once, iters)[0]
+  med = _median_time(once, iters)[0]
+  return (med, holder[0]) if return_state else med
+
+
+def _time_pipelined(compiled, state, args, iters):
+  """Mean seconds per step of `iters` steps dispatched back to back, synchronised once at the
+  end, as dpjax.train's loop runs them: against the synchronised median it shows the cost of
+  dispatch, or the overlap it buys."""
+  import jax
+  t0 = time.perf_counter()
+  for _ in range(iters):
+    state, m = compiled(state, *args)
+  jax.block_until_ready((state, m["loss"]))
+  return (time.perf_counter() - t0) / iters
 
 
 def bench_train(dtype, iters, batch, down_dims, conv_impl=""):
@@ -104,10 +117,11 @@ def bench_train(dtype, iters, batch, down_dims, conv_impl=""):
   t0 = time.perf_counter()
   compiled = jax.jit(step, donate_argnums=0).lower(state, data, windows).compile()
   compile_s = time.perf_counter() - t0
-  med = _time_steps(compiled, state, (data, windows), iters)
+  med, state = _time_steps(compiled, state, (data, windows), iters, return_state=True)
+  loop = _time_pipelined(compiled, state, (data, windows), iters)
   return dict(bench="train_step", dtype=dtype, conv=conv_impl or "default", batch=batch, n_params=int(n_params),
-              ms_per_step=med * 1e3, samples_per_s=batch / med, compile_s=compile_s,
-              device=jax.devices()[0].device_kind)
+              ms_per_step=med * 1e3, samples_per_s=batch / med, pipelined_ms=loop * 1e3,
+              compile_s=compile_s, device=jax.devices()[0].device_kind)
 
 
 def bench_seeds(n_seeds, iters, batch, down_dims):

@@ -127,8 +127,8 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
     * ``'taps'``: one matmul per tap over only the rows it reaches (no padding
       multiplied; inputs narrower than ``TAPS_MIN_CHANNELS`` use im2col);
     * ``'xla'``: ``lax.conv_general_dilated`` (NWC/WIO);
-    * ``'auto'`` (the default): per shape, the fastest on XLA:CPU, see
-      :func:`_auto_impl`.
+    * ``'auto'`` (the default): per shape and backend, the fastest measured,
+      see :func:`_auto_impl`.
 
     Args:
       x: ``[B, T, Cin]``.
@@ -150,7 +150,7 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
     dtype = _compute_dtype(dtype, x, kernel)
     p = k // 2
     if impl == "auto":
-        impl = _auto_impl(x.shape[0], x.shape[1], cin, k)
+        impl = _auto_impl(x.shape[0], x.shape[1], cin, k, jax.default_backend())
     if impl == "taps" and cin < TAPS_MIN_CHANNELS:
         impl = "im2col"
     if impl == "xla":
@@ -171,21 +171,27 @@ def conv1d_same(x: Array, kernel: Array, dtype: Optional[Dtype] = None, impl: st
     return _matmul(cols, kernel.reshape(k * cin, cout), dtype)
 
 
-def _auto_impl(batch: int, length: int, cin: int, k: int) -> str:
-    """The fastest lowering on XLA:CPU for one conv shape (measured, see profile_cpu).
+def _auto_impl(batch: int, length: int, cin: int, k: int, backend: str = "cpu") -> str:
+    """The fastest lowering for one conv shape, measured per backend.
 
     * few rows (``batch * length < AUTO_TAPS_MIN_ROWS``, e.g. sampling at
       batch 1), thin inputs (the action channels) or ``k == 1``: im2col, one
-      matmul that streams the weights once;
-    * ``length >= k``: ``lax.conv``, the fastest there (forward and both
-      gradients);
-    * ``length < k`` (the U-Net's deepest level, ``T = 4, k = 5``): per-tap
-      matmuls. ``lax.conv`` is pathological there (seconds instead of
-      milliseconds for the forward and the input gradient) and im2col spends
-      30% of its work on the zero padding.
+      matmul that streams the weights once (on the H100 too: DDIM-10 at
+      batch 1 took 4.6 ms with im2col and 12.7 ms with ``lax.conv``);
+    * on GPU otherwise ``lax.conv``: cuDNN handles every length, and the
+      reference train step took 11.7 ms with it against 13.8 ms with the
+      CPU choice below (H100, BENCHMARKS.md);
+    * on CPU with ``length >= k``: ``lax.conv``, the fastest there (forward
+      and both gradients);
+    * on CPU with ``length < k`` (the U-Net's deepest level, ``T = 4, k = 5``):
+      per-tap matmuls. XLA:CPU's ``lax.conv`` is pathological there (seconds
+      instead of milliseconds for the forward and the input gradient) and
+      im2col spends 30% of its work on the zero padding.
     """
     if k == 1 or cin < TAPS_MIN_CHANNELS or batch * length < AUTO_TAPS_MIN_ROWS:
         return "im2col"
+    if backend != "cpu":
+        return "xla"
     return "xla" if length >= k else "taps"
 
 

@@ -405,6 +405,17 @@ def test_auto_never_picks_lax_conv_for_a_kernel_longer_than_the_input():
     assert _auto_impl(1, 16, 256, 5) == "im2col"  # batch-1 sampling: one weight-streaming matmul
 
 
+def test_auto_on_gpu_uses_lax_conv_for_training_shapes_and_im2col_for_sampling():
+    """The H100 measurements behind the per-backend choice (BENCHMARKS.md, 2026-12-14)."""
+    from dpjax.nets.layers import _auto_impl
+
+    assert _auto_impl(256, 4, 1024, 5, "gpu") == "xla"   # the deepest level at batch 256
+    assert _auto_impl(256, 16, 256, 5, "gpu") == "xla"
+    assert _auto_impl(1, 16, 256, 5, "gpu") == "im2col"  # DDIM at batch 1: 4.6 ms vs 12.7 ms
+    assert _auto_impl(256, 16, 2, 5, "gpu") == "im2col"  # the 2-channel action input
+    assert _auto_impl(256, 4, 1024, 5, "cpu") == "taps"
+
+
 def test_bfloat16_runs_and_is_close_to_float32():
     T, Da, Dc, B = 8, 2, 6, 32
     x, t, c = _inputs(B, T, Da, Dc)
