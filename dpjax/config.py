@@ -29,6 +29,16 @@ class TrainConfig:
   n_action: int = 8                 # executed actions per prediction (reference Ta = 8)
   horizon: int = 16                 # predicted actions per chunk (reference 16)
   obs_norm: str = "limits"          # "limits" (min-max to [-1,1]) | "gaussian"
+  # --- image observations (an obs key 'image' / 'image_<camera>', e.g. --obs_keys=image,agent_pos)
+  render_size: int = 96             # side of the frames rendered from dataset/env states
+  crop_size: int = 84               # random crop when training, centre crop otherwise (0 = none)
+  encoder_widths: tuple = (64, 128, 256, 512)  # ResNet-18/GN stage widths (torchvision's)
+  encoder_feature_dim: int = 64     # encoder output features per frame (reference 64)
+  encoder_num_kp: int = 32          # spatial-softmax keypoints (reference 32)
+  encoder_lr_scale: float = 1.0     # encoder learning rate = lr * this (one encoder, all cameras)
+  pretrained_encoder: str = ""      # torchvision resnet18 state_dict .npz to start the trunk from
+  freeze_encoder: bool = False      # fixed encoder: train on its centre-crop features, cached
+                                    # once per dataset frame (no crop augmentation then)
   # --- network -------------------------------------------------------------------------------
   net: str = "unet1d"               # "unet1d" | "transformer"
   down_dims: tuple = (256, 512, 1024)  # U-Net channels per level (reference)
@@ -108,7 +118,7 @@ class TrainConfig:
 
 # Flags that a run may change without invalidating a checkpoint (they do not shape the state).
 RUNTIME_KEYS = frozenset({
-    "workdir", "seeds", "dataset", "dataset_keys", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
+    "workdir", "seeds", "dataset", "dataset_keys", "pretrained_encoder", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
     "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
     "num_inference_steps", "eta", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",

@@ -36,14 +36,40 @@ def define_flags():
   flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls behind latency_ms")
 
 
+def make_env(env, policy):
+  """The env (name or instance) a policy is evaluated in, checked against what it observes.
+
+  An image policy gets the env's image observation at the size it was trained on (Push-T:
+  image_obs=True, render_size), so frames are rendered inside the batched rollout's scan.
+  """
+  import envs
+  keys = getattr(policy, "image_keys", ())
+  if isinstance(env, str):
+    name = env
+    if keys:
+      try:
+        env = envs.make(name, image_obs=True, render_size=policy.image_size)
+      except ValueError as e:
+        raise ValueError(f"the policy is conditioned on images {list(keys)} but env {name!r} "
+                         f"has no image observation (image_obs/render_size): {e}") from e
+    else:
+      env = envs.make(name)
+  want = (policy.image_size, policy.image_size, 3)
+  shapes = env.observation_shapes
+  bad = [k for k in keys if tuple(shapes.get(k, ())) != want]
+  if bad:
+    raise ValueError(f"the policy needs {want} image observations {bad}; the env gives "
+                     f"{ {k: shapes.get(k) for k in bad} } (observations: {sorted(shapes)})")
+  return env
+
+
 class Evaluator:
   """A compiled batched evaluation of one policy in one env; `run(params)` -> summary dict."""
 
   def __init__(self, env, policy, n_episodes: int, n_steps: int | None = None, seed: int = 0):
     import jax
-    import envs
     from dpjax import rollout as rollout_lib
-    self.env = envs.make(env) if isinstance(env, str) else env
+    self.env = make_env(env, policy)
     self.policy = policy
     self.n_episodes = int(n_episodes)
     self.n_steps = int(n_steps or self.env.episode_length)
@@ -108,7 +134,6 @@ def main(argv):
     raise app.UsageError("--checkpoint is required")
   import jax
   import numpy as np
-  import envs
   from dpjax import checkpoint, media, policy as policy_lib
   try:
     overrides = {}
@@ -122,7 +147,7 @@ def main(argv):
     env_name = FLAGS.env or meta.get("dataset_meta", {}).get("env") or meta["config"]["eval_env"]
     if not env_name:
       raise ValueError("cannot tell which env to use: pass --env")
-    env = envs.make(env_name)
+    env = make_env(env_name, policy)
   except (ValueError, checkpoint.CheckpointError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(1)

@@ -26,14 +26,18 @@ def chunk_latency(policy, params, iters: int = 5, seed: int = 0) -> dict[str, fl
     raise ValueError(f"latency iters must be >= 1, got {iters}")
   obs_dim = policy_lib.normalizer_dim(policy.normalizer, "obs")
   history = policy.normalizer.unnormalize("obs", jnp.zeros((1, policy.chunk.n_obs, obs_dim)))
+  size = getattr(policy, "image_size", 0)
+  # Image policies: blank frames (the encoder's cost does not depend on their content).
+  images = {k: jnp.zeros((1, policy.chunk.n_obs, size, size, 3), jnp.uint8)
+            for k in getattr(policy, "image_keys", ())} or None
   keys = [jax.random.PRNGKey(seed + i) for i in range(iters + 1)]
   t0 = time.perf_counter()
-  compiled = jax.jit(policy.actions_from_obs).lower(params, history, keys[0]).compile()
+  compiled = jax.jit(policy.actions_from_obs).lower(params, history, keys[0], images).compile()
   compile_s = time.perf_counter() - t0
-  jax.block_until_ready(compiled(params, history, keys[0]))
+  jax.block_until_ready(compiled(params, history, keys[0], images))
   times = []
   for key in keys[1:]:
     t0 = time.perf_counter()
-    jax.block_until_ready(compiled(params, history, key))
+    jax.block_until_ready(compiled(params, history, key, images))
     times.append(time.perf_counter() - t0)
   return {"latency_ms": statistics.median(times) * 1e3, "latency_compile_s": compile_s}

@@ -22,6 +22,9 @@ class OptimConfig:
   total_steps: int = 10_000        # cosine decays to 0 at this step
   schedule: str = "cosine"         # "cosine" | "constant" (after warm-up)
   grad_clip_norm: float = 1.0      # global-norm clip; 0 disables (the reference does not clip)
+  # ((top-level params key, lr multiplier), ...): e.g. (('encoder', 0.1),) trains an image
+  # encoder at a tenth of the rate; a multiplier of 0 freezes that subtree (no weight decay).
+  group_lr_scales: tuple = ()
 
 
 def lr_schedule(cfg: OptimConfig) -> optax.Schedule:
@@ -46,11 +49,22 @@ def lr_schedule(cfg: OptimConfig) -> optax.Schedule:
 
 def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
   """AdamW on the schedule above, with optional global-norm clipping before it."""
-  adamw = optax.adamw(lr_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
-                      weight_decay=cfg.weight_decay)
+  adamw = _adamw(cfg, 1.0)
+  if cfg.group_lr_scales:
+    scales = dict(cfg.group_lr_scales)
+    txs = {k: optax.set_to_zero() if v == 0 else _adamw(cfg, v) for k, v in scales.items()}
+    txs["_rest"] = adamw
+    adamw = optax.multi_transform(
+        txs, lambda params: {k: (k if k in scales else "_rest") for k in params})
   if cfg.grad_clip_norm and cfg.grad_clip_norm > 0:
     return optax.chain(optax.clip_by_global_norm(cfg.grad_clip_norm), adamw)
   return adamw
+
+
+def _adamw(cfg: OptimConfig, scale: float) -> optax.GradientTransformation:
+  schedule = lr_schedule(cfg)
+  lr = schedule if scale == 1.0 else (lambda step: scale * schedule(step))
+  return optax.adamw(lr, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -81,4 +95,9 @@ def ema_decay(cfg: EMAConfig, step: jax.Array) -> jax.Array:
 
 def ema_update(ema_params, params, decay):
   """ema <- decay * ema + (1 - decay) * params, leaf by leaf."""
-  return jax.tree.map(lambda e, p: decay * e + (1.0 - decay) * p.astype(e.dtype), ema_params, params)
+  def one(e, p):
+    p = p.astype(e.dtype)
+    # The convex combination of equal values can round off by an ulp: frozen leaves (a frozen
+    # image encoder) must stay bit-identical.
+    return jnp.where(e == p, e, decay * e + (1.0 - decay) * p)
+  return jax.tree.map(one, ema_params, params)

@@ -9,6 +9,12 @@ Learned policies read only `env_state.obs`; experts may read the privileged stat
 state holds the observation history and the not-yet-executed part of the last action chunk, so
 receding-horizon replanning (every `n_action` steps) happens inside the rollout's scan.
 
+Image-conditioned policies (an image key such as 'image' among `obs_keys`) encode each of the
+last n_obs frames with one shared `ImageEncoder` (random crop when training, centre crop
+otherwise); per observation step the condition is [image features..., normalised low-dim obs].
+The encoder's parameters sit next to the denoiser's, params = {'net': ..., 'encoder': ...}, so
+EMA, checkpoints and sharding treat them like any other parameter.
+
 A learned policy also owns its training objective (`loss`) and its chunk predictor
 (`predict_chunk`), so the trainer and the evaluator cannot disagree on how actions are made.
 """
@@ -44,6 +50,24 @@ class ChunkConfig:
           f"{self.n_obs - 1 + self.n_action}")
 
 
+def is_image_key(key: str) -> bool:
+  """Observation keys holding uint8 [H, W, 3] frames (Push-T's 'image'; 'image_<camera>')."""
+  return key == "image" or key.startswith("image_")
+
+
+def image_keys(keys: Sequence[str]) -> tuple[str, ...]:
+  return tuple(k for k in keys if is_image_key(k))
+
+
+def lowdim_keys(keys: Sequence[str]) -> tuple[str, ...]:
+  return tuple(k for k in keys if not is_image_key(k))
+
+
+def feature_key(key: str) -> str:
+  """Batch entry holding cached encoder features of image key `key` (frozen encoder)."""
+  return f"features/{key}"
+
+
 def obs_vector(obs: dict[str, jax.Array], keys: Sequence[str]) -> jax.Array:
   """Concatenate the chosen observation entries along the last axis (the policy's input)."""
   missing = [k for k in keys if k not in obs]
@@ -54,9 +78,10 @@ def obs_vector(obs: dict[str, jax.Array], keys: Sequence[str]) -> jax.Array:
 
 @flax.struct.dataclass
 class PolicyState:
-  obs_history: jax.Array   # [B, n_obs, D] raw observations, oldest first
+  obs_history: jax.Array   # [B, n_obs, D] raw low-dim observations, oldest first
   actions: jax.Array       # [B, n_action, Da] raw actions of the current chunk
   t: jax.Array             # int32 scalar: control steps since reset (same for the whole batch)
+  images: Any = None       # image key -> uint8 [B, n_obs, H, W, 3] history (image policies)
 
 
 class ChunkPolicy:
@@ -68,53 +93,121 @@ class ChunkPolicy:
 
   kind = "chunk"
 
-  def __init__(self, net, normalizer: Normalizer, chunk: ChunkConfig, action_dim: int):
+  def __init__(self, net, normalizer: Normalizer, chunk: ChunkConfig, action_dim: int,
+               encoder=None, image_size: int = 0):
     self.net = net
     self.normalizer = normalizer
     self.chunk = chunk
     self.action_dim = action_dim
+    self.encoder = encoder        # ImageEncoder shared by all image keys, or None
+    self.image_size = int(image_size)  # side of the (uncropped) frames the encoder is fed
+    self.image_keys = image_keys(chunk.obs_keys)
+    self.lowdim_keys = lowdim_keys(chunk.obs_keys)
+    if self.image_keys and encoder is None:
+      raise ValueError(f"image keys {self.image_keys} need an image encoder")
 
   # --- conditioning -------------------------------------------------------------------------
-  def condition(self, obs_norm: jax.Array) -> jax.Array:
-    """[B, n_obs, D] normalised observations -> [B, n_obs * D] global condition."""
-    return obs_norm.reshape(obs_norm.shape[0], -1)
+  def condition(self, obs_norm: jax.Array, params=None, images=None, train=False,
+                key=None) -> jax.Array:
+    """[B, n_obs, D] normalised observations -> [B, n_obs * D'] global condition.
+
+    Image policies also take `params` and `images`: image key -> uint8 [B, n_obs, H, W, 3]
+    frames, or float [B, n_obs, F] features already encoded (the frozen encoder's cache).
+    `train` picks the random crop (from `key`) over the centre crop.
+    """
+    parts = []
+    for k in self.image_keys:
+      x = images[k]
+      if x.ndim == 5:
+        rngs = {"crop": key} if train else None
+        x = self.encoder.apply({"params": params["encoder"]}, x, train=train, rngs=rngs)
+      parts.append(x.astype(jnp.float32))
+    obs = jnp.concatenate(parts + [obs_norm], axis=-1) if parts else obs_norm
+    return obs.reshape(obs.shape[0], -1)
+
+  def batch_condition(self, params, batch, train=False, key=None) -> jax.Array:
+    """The condition of a training batch (images or cached features next to 'obs')."""
+    if not self.image_keys:
+      return self.condition(batch["obs"])
+    images = {k: batch[feature_key(k)] if feature_key(k) in batch else batch[k]
+              for k in self.image_keys}
+    return self.condition(batch["obs"], params, images, train=train, key=key)
+
+  def net_params(self, params):
+    return params["net"] if self.encoder is not None else params
 
   def apply_net(self, params, x, t, cond, train=False, key=None):
     rngs = {"dropout": key} if (train and key is not None) else None
-    return self.net.apply({"params": params}, x, t, cond, train=train, rngs=rngs)
+    return self.net.apply({"params": self.net_params(params)}, x, t, cond, train=train, rngs=rngs)
+
+  def obs_feature_dim(self, obs_dim: int) -> int:
+    """Condition width per observation step, for `obs_dim` low-dim entries."""
+    feats = self.encoder.feature_dim * len(self.image_keys) if self.encoder is not None else 0
+    return obs_dim + feats
 
   def init_params(self, key, obs_dim: int):
     x = jnp.zeros((1, self.chunk.horizon, self.action_dim), jnp.float32)
-    cond = jnp.zeros((1, self.chunk.n_obs * obs_dim), jnp.float32)
-    return self.net.init({"params": key}, x, jnp.zeros((1,), jnp.int32), cond)["params"]
+    cond = jnp.zeros((1, self.chunk.n_obs * self.obs_feature_dim(obs_dim)), jnp.float32)
+    if self.encoder is None:
+      return self.net.init({"params": key}, x, jnp.zeros((1,), jnp.int32), cond)["params"]
+    key_net, key_enc = jax.random.split(key)
+    image = jnp.zeros((1, self.image_size, self.image_size, 3), jnp.uint8)
+    return {"net": self.net.init({"params": key_net}, x, jnp.zeros((1,), jnp.int32),
+                                 cond)["params"],
+            "encoder": self.encoder.init({"params": key_enc}, image)["params"]}
+
+  def encode_images(self, params, images: jax.Array) -> jax.Array:
+    """uint8 [N, H, W, 3] -> [N, F] evaluation-mode (centre-crop) features."""
+    return self.encoder.apply({"params": params["encoder"]}, images, train=False)
 
   # --- acting -------------------------------------------------------------------------------
-  def actions_from_obs(self, params, obs_history: jax.Array, key) -> jax.Array:
-    """Raw observation history [B, n_obs, D] -> raw actions to execute [B, n_action, Da]."""
+  def actions_from_obs(self, params, obs_history: jax.Array, key, images=None) -> jax.Array:
+    """Raw observation history [B, n_obs, D] (+ image histories) -> raw actions to execute."""
     obs_norm = self.normalizer.normalize("obs", obs_history)
-    chunk = self.predict_chunk(params, self.condition(obs_norm), key)
+    if self.image_keys and images is None:
+      raise ValueError(f"this policy is conditioned on images {self.image_keys}; pass images")
+    chunk = self.predict_chunk(params, self.condition(obs_norm, params, images), key)
     start = self.chunk.n_obs - 1  # the reference executes from the current observation step on
     chunk = chunk[:, start:start + self.chunk.n_action]
     return self.normalizer.unnormalize("action", chunk)
 
+  def _frames(self, env_state) -> dict[str, jax.Array] | None:
+    if not self.image_keys:
+      return None
+    missing = [k for k in self.image_keys if k not in env_state.obs]
+    if missing:
+      raise ValueError(f"the policy needs image observations {missing} but the env gives only "
+                       f"{sorted(env_state.obs)} (Push-T: make it with image_obs=True)")
+    return {k: env_state.obs[k] for k in self.image_keys}
+
   def init(self, env_state) -> PolicyState:
-    obs = obs_vector(env_state.obs, self.chunk.obs_keys)
+    obs = obs_vector(env_state.obs, self.lowdim_keys)
     batch = obs.shape[0]
+    frames = self._frames(env_state)
+    images = None if frames is None else jax.tree.map(
+        lambda f: jnp.repeat(f[:, None], self.chunk.n_obs, axis=1), frames)
     return PolicyState(
         obs_history=jnp.repeat(obs[:, None], self.chunk.n_obs, axis=1),
         actions=jnp.zeros((batch, self.chunk.n_action, self.action_dim), jnp.float32),
-        t=jnp.zeros((), jnp.int32))
+        t=jnp.zeros((), jnp.int32), images=images)
 
   def act(self, params, pstate: PolicyState, env_state, key):
-    obs = obs_vector(env_state.obs, self.chunk.obs_keys)
-    # At t == 0 the history is the first observation repeated (the reference's padding).
-    history = jnp.where(pstate.t == 0, jnp.repeat(obs[:, None], self.chunk.n_obs, axis=1),
-                        jnp.concatenate([pstate.obs_history[:, 1:], obs[:, None]], axis=1))
+    n_obs = self.chunk.n_obs
+
+    def push(old, new):
+      # At t == 0 the history is the first observation repeated (the reference's padding).
+      return jnp.where(pstate.t == 0, jnp.repeat(new[:, None], n_obs, axis=1),
+                       jnp.concatenate([old[:, 1:], new[:, None]], axis=1))
+
+    history = push(pstate.obs_history, obs_vector(env_state.obs, self.lowdim_keys))
+    frames = self._frames(env_state)
+    images = None if frames is None else jax.tree.map(push, pstate.images, frames)
     slot = pstate.t % self.chunk.n_action
-    actions = jax.lax.cond(slot == 0, lambda: self.actions_from_obs(params, history, key),
+    actions = jax.lax.cond(slot == 0, lambda: self.actions_from_obs(params, history, key, images),
                            lambda: pstate.actions)
     action = actions[:, slot]
-    return PolicyState(obs_history=history, actions=actions, t=pstate.t + 1), action
+    return PolicyState(obs_history=history, actions=actions, t=pstate.t + 1,
+                       images=images), action
 
 
 class DiffusionPolicy(ChunkPolicy):
@@ -123,8 +216,9 @@ class DiffusionPolicy(ChunkPolicy):
   kind = "diffusion"
 
   def __init__(self, net, normalizer, chunk, action_dim, schedule: diffusion.NoiseSchedule,
-               num_inference_steps: int = 10, sampler: str = "ddim", eta: float = 0.0):
-    super().__init__(net, normalizer, chunk, action_dim)
+               num_inference_steps: int = 10, sampler: str = "ddim", eta: float = 0.0,
+               encoder=None, image_size: int = 0):
+    super().__init__(net, normalizer, chunk, action_dim, encoder, image_size)
     self.schedule = schedule
     self.num_inference_steps = int(num_inference_steps)
     self.sampler = sampler
@@ -138,16 +232,20 @@ class DiffusionPolicy(ChunkPolicy):
   def with_sampler(self, sampler: str, num_inference_steps: int, eta: float = 0.0):
     """The same trained policy with another sampler (evaluation-time sweeps need no retraining)."""
     return DiffusionPolicy(self.net, self.normalizer, self.chunk, self.action_dim, self.schedule,
-                           num_inference_steps, sampler, eta)
+                           num_inference_steps, sampler, eta, self.encoder, self.image_size)
 
   def loss(self, params, batch, key):
     """Denoising loss on one batch of normalised windows {'obs': [B,n_obs,D], 'action': [B,H,Da]}."""
+    key_crop = None
+    if self.image_keys:  # only image policies split off a crop key: low-dim runs replay as before
+      key, key_crop = jax.random.split(key)
     key_noise, key_t, key_drop = jax.random.split(key, 3)
     x0 = batch["action"]
     noise = jax.random.normal(key_noise, x0.shape, x0.dtype)
     t = jax.random.randint(key_t, (x0.shape[0],), 0, self.schedule.num_train_timesteps)
     x_t = diffusion.add_noise(self.schedule, x0, noise, t)
-    pred = self.apply_net(params, x_t, t, self.condition(batch["obs"]), train=True, key=key_drop)
+    cond = self.batch_condition(params, batch, train=True, key=key_crop)
+    pred = self.apply_net(params, x_t, t, cond, train=True, key=key_drop)
     target = diffusion.training_target(self.schedule, x0, noise, t)
     return jnp.mean(jnp.square(pred.astype(jnp.float32) - target))
 
@@ -177,7 +275,11 @@ class BCPolicy(ChunkPolicy):
     return self.apply_net(params, x, t, cond, train=train, key=key).astype(jnp.float32)
 
   def loss(self, params, batch, key):
-    pred = self._regress(params, self.condition(batch["obs"]), train=True, key=key)
+    key_crop = None
+    if self.image_keys:
+      key, key_crop = jax.random.split(key)
+    cond = self.batch_condition(params, batch, train=True, key=key_crop)
+    pred = self._regress(params, cond, train=True, key=key)
     return jnp.mean(jnp.square(pred - batch["action"]))
 
   def predict_chunk(self, params, cond, key):
@@ -189,9 +291,9 @@ class BCPolicy(ChunkPolicy):
 def make_policy(cfg, normalizer: Normalizer, obs_dim: int, action_dim: int) -> ChunkPolicy:
   """The policy a TrainConfig describes (network factory + schedule + chunking)."""
   from dpjax import nets  # local: nets pull in flax modules only when a policy is built
-  del obs_dim  # the nets infer the condition width at init
   chunk = ChunkConfig(obs_keys=tuple(cfg.obs_keys), n_obs=cfg.n_obs, n_action=cfg.n_action,
                       horizon=cfg.horizon)
+  encoder, image_size = make_encoder(cfg)
   dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
   if cfg.net == "unet1d":
     net_kw = dict(down_dims=tuple(cfg.down_dims), kernel_size=cfg.kernel_size,
@@ -204,10 +306,13 @@ def make_policy(cfg, normalizer: Normalizer, obs_dim: int, action_dim: int) -> C
                   causal_attn=cfg.causal_attn, p_drop_emb=cfg.p_drop_emb,
                   p_drop_attn=cfg.p_drop_attn, n_cond_tokens=cfg.n_obs, dtype=dtype)
   net = nets.make_denoiser(cfg.net, action_dim=action_dim,
-                           global_cond_dim=cfg.n_obs * normalizer_dim(normalizer, "obs"),
+                           global_cond_dim=cfg.n_obs * (normalizer_dim(normalizer, "obs") + (
+                               encoder.feature_dim * len(image_keys(cfg.obs_keys))
+                               if encoder is not None else 0)),
                            horizon=cfg.horizon, **net_kw)
+  del obs_dim  # the nets infer the condition width at init
   if cfg.policy == "bc":
-    return BCPolicy(net, normalizer, chunk, action_dim)
+    return BCPolicy(net, normalizer, chunk, action_dim, encoder, image_size)
   if cfg.policy != "diffusion":
     raise ValueError(f"unknown policy {cfg.policy!r}; use 'diffusion' or 'bc'")
   schedule = diffusion.make_schedule(cfg.beta_schedule, cfg.num_train_timesteps,
@@ -215,7 +320,32 @@ def make_policy(cfg, normalizer: Normalizer, obs_dim: int, action_dim: int) -> C
                                      clip_sample=cfg.clip_sample)
   return DiffusionPolicy(net, normalizer, chunk, action_dim, schedule,
                          num_inference_steps=cfg.num_inference_steps, sampler=cfg.sampler,
-                         eta=cfg.eta)
+                         eta=cfg.eta, encoder=encoder, image_size=image_size)
+
+
+def make_encoder(cfg):
+  """(ImageEncoder, image side) for a config with image obs keys, else (None, 0)."""
+  keys = image_keys(cfg.obs_keys)
+  if not keys:
+    return None, 0
+  from dpjax.nets import vision
+  if not lowdim_keys(cfg.obs_keys):
+    raise ValueError(f"--obs_keys={','.join(cfg.obs_keys)}: image policies also need a low-dim "
+                     f"key (e.g. agent_pos)")
+  if cfg.crop_size < 0 or cfg.crop_size > cfg.render_size:
+    raise ValueError(f"--crop_size={cfg.crop_size} does not fit --render_size={cfg.render_size} "
+                     f"images (0 disables cropping)")
+  if len(cfg.encoder_widths) != 4 or any(w % vision.GN_CHANNELS_PER_GROUP
+                                         for w in cfg.encoder_widths):
+    raise ValueError(f"--encoder_widths={cfg.encoder_widths}: need 4 stage widths, multiples of "
+                     f"{vision.GN_CHANNELS_PER_GROUP} (GroupNorm groups of 16 channels)")
+  if cfg.pretrained_encoder and tuple(cfg.encoder_widths) != vision.STAGE_WIDTHS:
+    raise ValueError(f"--pretrained_encoder loads torchvision's ResNet-18: needs "
+                     f"--encoder_widths={','.join(map(str, vision.STAGE_WIDTHS))}")
+  encoder = vision.ImageEncoder(feature_dim=cfg.encoder_feature_dim, num_kp=cfg.encoder_num_kp,
+                                crop_size=cfg.crop_size or None,
+                                widths=tuple(cfg.encoder_widths))
+  return encoder, int(cfg.render_size)
 
 
 def normalizer_dim(normalizer: Normalizer, key: str) -> int:

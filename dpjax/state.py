@@ -22,10 +22,18 @@ class TrainState:
 def optim_configs(cfg) -> tuple[optim.OptimConfig, optim.EMAConfig]:
   opt = optim.OptimConfig(lr=cfg.lr, b1=cfg.b1, b2=cfg.b2, weight_decay=cfg.weight_decay,
                           warmup_steps=cfg.warmup_steps, total_steps=cfg.num_steps,
-                          schedule=cfg.lr_schedule, grad_clip_norm=cfg.grad_clip_norm)
+                          schedule=cfg.lr_schedule, grad_clip_norm=cfg.grad_clip_norm,
+                          group_lr_scales=_group_lr_scales(cfg))
   ema = optim.EMAConfig(mode=cfg.ema, power=cfg.ema_power, max_decay=cfg.ema_max_decay,
                         decay=cfg.ema_decay)
   return opt, ema
+
+
+def _group_lr_scales(cfg) -> tuple:
+  from dpjax import policy as policy_lib
+  if not policy_lib.image_keys(cfg.obs_keys):
+    return ()  # low-dim params are one flat tree: the plain optimiser, as before
+  return (("encoder", 0.0 if cfg.freeze_encoder else float(cfg.encoder_lr_scale)),)
 
 
 def init_state(policy, cfg, key: jax.Array, obs_dim: int) -> TrainState:

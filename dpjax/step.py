@@ -19,15 +19,18 @@ def _global_norm(tree):
 
 def make_batch(data, windows, key, batch_size: int, n_obs: int, horizon: int, sharding=None,
                n_windows=None):
-  """Sample `batch_size` windows; obs keeps the first n_obs frames, action the whole horizon.
+  """Sample `batch_size` windows; action keeps the whole horizon, every other key (obs, images,
+  cached image features) only the first n_obs frames.
 
   `n_windows` (default: all rows of `windows`) samples only the first rows, so runs whose window
   tables differ in length can be padded to one shape and vmapped (dpjax.seeds).
   """
   rows = data_lib.sample_rows(key, windows.shape[0] if n_windows is None else n_windows,
                               batch_size)
-  win = data_lib.gather_windows(data, windows, rows, horizon)
-  batch = {"obs": win["obs"][:, :n_obs], "action": win["action"]}
+  idx = data_lib.window_frame_indices(windows, rows, horizon)
+  # Observation entries are gathered for n_obs frames only: images would cost horizon / n_obs
+  # times the memory traffic otherwise.
+  batch = {k: jnp.asarray(v)[idx if k == "action" else idx[:, :n_obs]] for k, v in data.items()}
   if sharding is not None:
     batch = jax.lax.with_sharding_constraint(batch, sharding)
   return batch

@@ -79,6 +79,10 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     raise ValueError("--workdir is required (the run directory for checkpoints and metrics)")
   if not cfg.dataset:
     raise ValueError("--dataset is required (a directory written by `python -m dpjax.collect`)")
+  if cfg.pretrained_encoder and not os.path.isfile(cfg.pretrained_encoder):
+    raise FileNotFoundError(f"--pretrained_encoder={cfg.pretrained_encoder}: no such file (save "
+                            f"torchvision's resnet18 state_dict with np.savez; nothing is "
+                            f"downloaded)")
   if cfg.coordinator_address and cfg.num_processes > 1 and not _distributed_ready():
     if "jax_cpu_collectives_implementation" in jax.config.values:
       jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU-only hosts, tests
@@ -116,6 +120,8 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     normalizer = td.fit_normalizer(cfg)
   obs_dim, action_dim = obs_all.shape[-1], act_all.shape[-1]
   # The whole (normalised) dataset lives on the device; windows are gathered inside the step.
+  # Images are rendered once at load (load_training_data): every frame is drawn once instead of
+  # batch * n_obs frames per step.
   data = put_replicated({"obs": np.asarray(normalizer.normalize("obs", obs_all)),
                          "action": np.asarray(normalizer.normalize("action", act_all))})
   windows = put_replicated(np.asarray(train_windows, np.int32))
@@ -136,6 +142,19 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     log(f"resumed from {cfg.workdir} at step {int(state.step)}")
   else:
     state = jax.jit(init_fn, out_shardings=replicated)()
+    if cfg.pretrained_encoder:
+      state = _with_pretrained_encoder(state, cfg.pretrained_encoder, put_replicated)
+  if td.images:
+    if cfg.freeze_encoder:
+      # A fixed encoder maps each frame to one feature vector (centre crop: no augmentation), so
+      # the trunk runs once per dataset frame instead of batch * n_obs times per step.
+      t0 = time.time()
+      feats = {policy_lib.feature_key(k): encode_frames(policy, state.params, v)
+               for k, v in td.images.items()}
+      log(f"frozen encoder: cached features of {len(obs_all)} frames in {time.time() - t0:.1f}s")
+      data = dict(data, **put_replicated(feats))
+    else:
+      data = dict(data, **put_replicated(td.images))
   meta = dict(config=cfg.to_dict(), normalizer=normalizer.to_dict(), obs_dim=int(obs_dim),
               action_dim=int(action_dim), n_params=n_params, dataset=os.path.abspath(cfg.dataset),
               dataset_meta={k: v for k, v in store.meta.items() if k != "per_episode"},
@@ -160,7 +179,7 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     batch = step_lib.make_batch(data, windows, key_batch, cfg.batch_size, cfg.n_obs,
                                 cfg.horizon, batch_sharding)
     loss = policy.loss(params, batch, key_loss)
-    pred = policy.predict_chunk(params, policy.condition(batch["obs"]), key_sample)
+    pred = policy.predict_chunk(params, policy.batch_condition(params, batch), key_sample)
     return loss, jnp.mean(jnp.square(pred - batch["action"]))
 
   def validate(state):
@@ -175,7 +194,8 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
   evaluator = None
   if cfg.eval_env:
     from dpjax import eval as eval_lib
-    evaluator = eval_lib.Evaluator(cfg.eval_env, policy, n_episodes=cfg.eval_episodes,
+    evaluator = eval_lib.Evaluator(eval_lib.make_env(cfg.eval_env, policy), policy,
+                                   n_episodes=cfg.eval_episodes,
                                    n_steps=cfg.eval_steps or None, seed=cfg.seed + 12345)
 
   def run_eval(state, step):
@@ -275,6 +295,7 @@ class TrainingData:
   val_eps: Any
   train_windows: Any        # int32 [W, 3]: (episode_start, episode_end, window_start)
   val_windows: Any
+  images: Any = None        # image obs key -> uint8 [N, R, R, 3] (image policies), else {}
 
   def fit_normalizer(self, cfg):
     """Statistics of the training episodes only, as the reference computes them."""
@@ -288,8 +309,13 @@ def load_training_data(cfg: config_lib.TrainConfig, log=print) -> TrainingData:
   """Read the dataset, split it by episode (seeded by --seed) and build the window tables."""
   import numpy as np
   from dpjax import data as data_lib
+  from dpjax import policy as policy_lib
   store = data_lib.open_dataset(cfg.dataset, key_map=cfg.dataset_keys or None)
-  obs_all = np.concatenate([_key(store, f"obs/{k}").astype(np.float32) for k in cfg.obs_keys], -1)
+  policy_lib.make_encoder(cfg)  # a bad image config fails before any rendering
+  obs_all = np.concatenate([_key(store, f"obs/{k}").astype(np.float32)
+                            for k in policy_lib.lowdim_keys(cfg.obs_keys)], -1)
+  images = {k: dataset_images(store, k, cfg.render_size, log)
+            for k in policy_lib.image_keys(cfg.obs_keys)}
   act_all = _key(store, "action").astype(np.float32)
   train_eps, val_eps = data_lib.split_episodes(store.n_episodes, cfg.val_ratio, cfg.seed,
                                                cfg.max_train_episodes or None)
@@ -304,7 +330,77 @@ def load_training_data(cfg: config_lib.TrainConfig, log=print) -> TrainingData:
                         f"short for horizon {cfg.horizon}")
   val_windows, _ = (data_lib.make_windows(store.episode_ends, cfg.horizon, pad_before, pad_after,
                                           val_eps) if len(val_eps) else (np.zeros((0, 3), np.int32), 0))
-  return TrainingData(store, obs_all, act_all, train_eps, val_eps, train_windows, val_windows)
+  return TrainingData(store, obs_all, act_all, train_eps, val_eps, train_windows, val_windows,
+                      images)
+
+
+def dataset_images(store, key: str, size: int, log=print, chunk: int = 512):
+  """uint8 [N, size, size, 3] frames of image key `key`: stored ones, else rendered from states.
+
+  Rendering uses the env's own rasteriser on `reset_to_state(state)`, so the frames are exactly
+  what the evaluator's env shows the policy (Push-T: obs['image'] with image_obs=True).
+  """
+  import time as _t
+  import jax
+  import numpy as np
+  import envs
+  stored = store.data.get(f"obs/{key}")
+  if stored is not None:
+    if stored.shape[1:] != (size, size, 3) or stored.dtype != np.uint8:
+      raise ValueError(f"dataset key obs/{key} is {stored.dtype} {stored.shape[1:]}; "
+                       f"--render_size={size} needs uint8 ({size}, {size}, 3)")
+    return stored
+  env_name = store.meta.get("env", "")
+  if key != "image":
+    raise ValueError(f"dataset has no obs/{key} and only key 'image' can be rendered from states")
+  if "state" not in store.data or env_name not in envs.registered():
+    raise ValueError(f"--obs_keys has {key!r} but the dataset has no obs/{key} frames, and its "
+                     f"env ({env_name or 'not recorded'}) and 'state' key (present: "
+                     f"{'state' in store.data}) cannot render them: image policies need a "
+                     f"dataset of an env with images (e.g. pusht, from dpjax.collect)")
+  try:
+    env = envs.make(env_name, render_size=size)
+  except ValueError as e:
+    raise ValueError(f"env {env_name!r} cannot render {size} px images for --obs_keys={key}: "
+                     f"{e}") from e
+  render = jax.jit(jax.vmap(lambda v: env.render(env.reset_to_state(v))))
+  states = np.asarray(store.data["state"], np.float32)
+  t0 = _t.time()
+  out = np.empty((len(states), size, size, 3), np.uint8)
+  for i in range(0, len(states), chunk):
+    part = states[i:i + chunk]
+    # Fixed-shape chunks: one compilation whatever the dataset length.
+    padded = np.concatenate([part, np.repeat(part[-1:], chunk - len(part), 0)])
+    out[i:i + len(part)] = np.asarray(render(padded))[:len(part)]
+  log(f"rendered {len(states)} {size} px frames of {key!r} in {_t.time() - t0:.1f}s")
+  return out
+
+
+def encode_frames(policy, params, images, chunk: int = 256):
+  """[N, F] evaluation-mode encoder features of uint8 [N, H, W, 3] frames (fixed-shape chunks)."""
+  import jax
+  import numpy as np
+  encode = jax.jit(policy.encode_images)
+  images = np.asarray(images)
+  out = []
+  for i in range(0, len(images), chunk):
+    part = images[i:i + chunk]
+    padded = np.concatenate([part, np.repeat(part[-1:], chunk - len(part), 0)])
+    out.append(np.asarray(encode(params, padded))[:len(part)])
+  return np.concatenate(out).astype(np.float32)
+
+
+def _with_pretrained_encoder(state, path, put):
+  """A fresh state whose encoder trunk (params and EMA) starts from torchvision weights."""
+  import jax
+  from dpjax.nets import vision
+  trunk = put(vision.load_torchvision_resnet18(path))
+
+  def swap(params):
+    enc = dict(params["encoder"], backbone=trunk)
+    return dict(params, encoder=enc)
+
+  return state.replace(params=swap(state.params), ema_params=swap(state.ema_params))
 
 
 def _key(store, key):
@@ -369,7 +465,10 @@ def main(argv):
   try:
     cfg = config_lib.config_from_flags()
     if cfg.seeds:
-      from dpjax import seeds
+      from dpjax import policy as policy_lib, seeds
+      if policy_lib.image_keys(cfg.obs_keys):
+        raise ValueError("--seeds does not handle image observations yet; train one --seed at "
+                         "a time")
       metrics = seeds.train_seeds(cfg)
     else:
       metrics = train(cfg)

@@ -36,7 +36,7 @@ def make_expert(env, env_name: str, name: str = "", **config):
 def _import_builtin():
   # Experts live beside their envs and register on import.
   import importlib
-  for mod in ("envs.pusht.expert",):
+  for mod in ("envs.pusht.expert", "envs.arm.expert", "envs.hand.expert"):
     try:
       importlib.import_module(mod)
     except ModuleNotFoundError as e:

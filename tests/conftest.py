@@ -7,6 +7,15 @@ import sys
 import numpy as np
 import pytest
 
+# One XLA:CPU thread per test process (set before jax is imported). The suite runs as two pytest
+# workers on the 2-core CI machine (README: pytest -n 2); with XLA's default thread pools each
+# worker would oversubscribe the cores, and MJX programs were seen to stall for many minutes
+# with every thread waiting (a 64-episode hand rollout: stalled past 15 min, 15 s with these
+# flags).
+_XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
+  os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _XLA_ONE_THREAD).strip()
+
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
   sys.path.insert(0, ROOT)

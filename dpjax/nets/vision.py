@@ -145,6 +145,8 @@ class ResNet18GN(nn.Module):
 
   Sizes round up at each stride-2 step (84 -> 42 -> 21 -> 11 -> 6 -> 3; 96 ->
   ... -> 3), as in torch. 11,176,512 parameters, as torchvision's trunk with BN.
+  ``widths`` (channels of the four stages; the stem has ``widths[0]``) can shrink
+  the trunk for CPU-sized runs; only the default loads torchvision weights.
 
   ``stem_impl`` picks the 7 x 7 / 2 stem's lowering; both compute the same
   function. Measured on the 2-core Ice Lake Xeon (jax 0.10.2, shared), batch
@@ -155,18 +157,21 @@ class ResNet18GN(nn.Module):
   """
 
   stem_impl: str = "xla"
+  widths: tuple = STAGE_WIDTHS
 
   @nn.compact
   def __call__(self, x: Array) -> Array:
+    if len(self.widths) != len(STAGE_WIDTHS):
+      raise ValueError(f"ResNet18GN needs {len(STAGE_WIDTHS)} stage widths, got {self.widths}")
     if self.stem_impl not in STEM_IMPLS:
       raise ValueError(f"unknown stem_impl {self.stem_impl!r}; choose one of {STEM_IMPLS}")
     if x.ndim != 4 or x.shape[-1] != 3:
       raise ValueError(f"ResNet18GN expects NHWC RGB [B, H, W, 3], got {x.shape}")
     x = x.astype(jnp.float32)
-    x = Conv2d(64, 7, 2, 3, impl=self.stem_impl, name="conv1")(x)
+    x = Conv2d(self.widths[0], 7, 2, 3, impl=self.stem_impl, name="conv1")(x)
     x = nn.relu(GroupNorm2d(name="bn1")(x))
     x = max_pool_3x3_s2(x)
-    for s, width in enumerate(STAGE_WIDTHS):
+    for s, width in enumerate(self.widths):
       for b in range(BLOCKS_PER_STAGE):
         stride = 2 if (s > 0 and b == 0) else 1
         x = BasicBlock(width, stride, name=f"layer{s + 1}_{b}")(x)
@@ -279,7 +284,7 @@ class ImageEncoder(nn.Module):
       caller crops (then train and eval compute the same function: there is
       no dropout and GroupNorm has no batch statistics).
     temperature / learnable_temperature: see :class:`SpatialSoftmax`.
-    stem_impl: see :class:`ResNet18GN`.
+    stem_impl, widths: see :class:`ResNet18GN`.
 
   Call: ``images`` ``[B, H, W, 3]`` or ``[B, T, H, W, 3]`` (uint8 or float in
   [0, 1]) -> float32 ``[B, feature_dim]`` or ``[B, T, feature_dim]``.
@@ -292,6 +297,7 @@ class ImageEncoder(nn.Module):
   temperature: float = 1.0
   learnable_temperature: bool = False
   stem_impl: str = "xla"
+  widths: tuple = STAGE_WIDTHS
 
   @nn.compact
   def __call__(self, images: Array, train: bool = False) -> Array:
@@ -304,7 +310,7 @@ class ImageEncoder(nn.Module):
         images = center_crop(images, self.crop_size)
     lead = images.shape[:-3]
     x = normalize_images(images, self.imagenet_norm).reshape((-1,) + images.shape[-3:])
-    x = ResNet18GN(stem_impl=self.stem_impl, name="backbone")(x)
+    x = ResNet18GN(stem_impl=self.stem_impl, widths=tuple(self.widths), name="backbone")(x)
     x = SpatialSoftmax(self.num_kp, self.temperature, self.learnable_temperature, name="pool")(x)
     x = Dense(self.feature_dim, name="proj")(x)
     return x.astype(jnp.float32).reshape(lead + (self.feature_dim,))

@@ -60,10 +60,14 @@ def test_register_custom_factory():
     registry._DEFAULTS.pop("_test_dummy")
 
 
+SMOKE_STEPS = 3
+
+
 @pytest.mark.parametrize("name", envs.registered())
 def test_smoke_batched_episode(name):
-  """jit + vmap reset/step over a batch of 4 for a whole episode: shapes, finiteness, done."""
-  env = envs.make(name)
+  """jit + vmap reset/step over a batch of 4 for a whole (shortened) episode: shapes,
+  finiteness, done. Episodes are cut to SMOKE_STEPS: MJX envs cost ~1 s per step on 2 CPU cores."""
+  env = envs.make(name, episode_length=min(envs.default_config(name).episode_length, SMOKE_STEPS))
   batch, n = 4, env.episode_length
   lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
   assert lo.shape == hi.shape == (env.action_size,)
@@ -93,7 +97,9 @@ def test_smoke_batched_episode(name):
     assert np.all(np.isfinite(np.asarray(jax.vmap(env.state_vector)(st))))
   assert not np.any(s0.done)
   done = np.asarray(done)
-  assert not np.any(done[: n - 1]) or getattr(env.config, "terminate_on_success", False)
+  early = getattr(env.config, "terminate_on_success", False) or getattr(env, "terminates_early", False)
+  assert not np.any(done[: n - 1]) or early
+  assert np.all(np.diff(done.astype(np.int32), axis=0) >= 0)  # once done, done for good
   assert np.all(done[n - 1])
   np.testing.assert_array_equal(np.asarray(s.info["step"]), n)
   np.testing.assert_array_equal(np.asarray(reward[-1]), np.asarray(s.reward))

@@ -46,16 +46,16 @@ def _random_params(model, *args, seed=0, **kwargs):
 
 
 # ---------------------------------------------------------------- closed-form topology count
-def _resnet18_trunk_count():
+def _resnet18_trunk_count(widths=(64, 128, 256, 512)):
   """ResNet-18 without fc from its topology: bias-free convs, 2 affine params per norm channel."""
   conv = lambda cin, cout, k: cin * cout * k * k
   norm = lambda c: 2 * c
-  total = conv(3, 64, 7) + norm(64)
-  cin = 64
-  for width in (64, 128, 256, 512):
+  total = conv(3, widths[0], 7) + norm(widths[0])
+  cin = widths[0]
+  for s, width in enumerate(widths):
     for b in range(2):
       total += conv(cin, width, 3) + norm(width) + conv(width, width, 3) + norm(width)
-      if cin != width:
+      if cin != width or (s > 0 and b == 0):  # torchvision: a projection wherever stride is 2
         total += conv(cin, width, 1) + norm(width)
       cin = width
   return total
@@ -70,6 +70,19 @@ def test_param_count_matches_topology_and_torchvision():
   assert enc == TORCHVISION_TRUNK_PARAMS + (512 * 32 + 32) + (64 * 64 + 64) == 11_197_088
   # Counts do not depend on the image size; learnable temperature adds one scalar.
   assert param_count(ImageEncoder(learnable_temperature=True), jnp.zeros((1, 64, 64, 3))) == enc + 1
+
+
+def test_narrow_trunk_keeps_the_topology():
+  widths = (16, 16, 32, 32)
+  x = jnp.zeros((1, 48, 48, 3))
+  assert param_count(ResNet18GN(widths=widths), x) == _resnet18_trunk_count(widths)
+  trunk = ResNet18GN(widths=widths)
+  y = jax.eval_shape(lambda x: trunk.init_with_output(jax.random.key(0), x)[0], x)
+  assert y.shape == (1, 2, 2, 32)
+  enc = param_count(ImageEncoder(feature_dim=8, num_kp=4, widths=widths), x)
+  assert enc == _resnet18_trunk_count(widths) + (32 * 4 + 4) + (8 * 8 + 8)
+  with pytest.raises(ValueError, match="multiple of 16"):
+    param_count(ResNet18GN(widths=(8, 16, 32, 32)), x)
 
 
 def test_shapes():
