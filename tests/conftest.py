@@ -61,3 +61,15 @@ def write_random(path, n_episodes=8, length=20, obs_dim=3, act_dim=2, seed=0):
 @pytest.fixture
 def random_dataset(tmp_path):
   return write_random(tmp_path / "data")
+
+
+# The slowest files first: `pytest -n 2 --dist loadfile` hands files to the workers in collection
+# order, so a slow file collected last would run alone at the end while the other worker idles.
+_SLOW_FIRST = ("test_grid.py", "test_env_registry.py", "test_train.py", "test_pusht_e2e.py",
+               "test_arm_robot.py", "test_seeds.py", "test_arm_tasks.py", "test_image_policy.py",
+               "test_formats.py", "test_hand.py")
+
+
+def pytest_collection_modifyitems(config, items):
+  rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
+  items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(rank)))

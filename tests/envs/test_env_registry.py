@@ -65,10 +65,10 @@ SMOKE_STEPS = 3
 
 @pytest.mark.parametrize("name", envs.registered())
 def test_smoke_batched_episode(name):
-  """jit + vmap reset/step over a batch of 4 for a whole (shortened) episode: shapes,
+  """jit + vmap reset/step over a batch of 2 for a whole (shortened) episode: shapes,
   finiteness, done. Episodes are cut to SMOKE_STEPS: MJX envs cost ~1 s per step on 2 CPU cores."""
   env = envs.make(name, episode_length=min(envs.default_config(name).episode_length, SMOKE_STEPS))
-  batch, n = 4, env.episode_length
+  batch, n = 2, env.episode_length
   lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
   assert lo.shape == hi.shape == (env.action_size,)
   assert env.control_dt > 0 and isinstance(env.score_metric, str)
