@@ -90,3 +90,14 @@ class Env(abc.ABC):
   @abc.abstractmethod
   def score_metric(self) -> str:
     """Name of the `metrics` entry whose maximum over an episode is the episode's score."""
+
+
+def initial_state(pipeline_state: Any, obs: dict[str, jax.Array], metrics: dict[str, jax.Array],
+                  rng: jax.Array) -> State:
+  """The State of a fresh episode (step 0, not done); `rng` is stored as raw uint32 key data so
+  that it stays a plain array for jnp.where and vmap."""
+  if jax.numpy.issubdtype(rng.dtype, jax.dtypes.prng_key):
+    rng = jax.random.key_data(rng)
+  return State(pipeline_state=pipeline_state, obs=obs, reward=metrics["reward"],
+               done=jax.numpy.asarray(False), metrics=metrics,
+               info={"step": jax.numpy.asarray(0, jax.numpy.int32), "rng": rng})

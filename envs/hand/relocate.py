@@ -24,6 +24,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import base
+from envs.hand import common
 
 XML_PATH = os.path.join(os.path.dirname(os.path.abspath(__file__)), "hand.xml")
 N_HAND = 22            # wrist 6 + fingers 16: qpos/qvel/ctrl indices 0..21
@@ -161,10 +162,7 @@ class HandRelocateEnv(base.Env):
     gx, gy = jnp.meshgrid(xs, -xs)  # image rows run from +y (top) to -y
     img = jnp.broadcast_to(jnp.asarray([153, 128, 102], jnp.uint8), (n, n, 3))
 
-    def disk(img, c, r, color):
-      mask = (gx - c[0]) ** 2 + (gy - c[1]) ** 2 <= r * r
-      return jnp.where(mask[..., None], jnp.asarray(color, jnp.uint8), img)
-
+    disk = lambda img, c, r, color: common.disk(img, gx, gy, c, r, color)
     img = disk(img, ps["target"], self.config.success_radius, (60, 200, 60))
     img = disk(img, d.qpos[22:24], self.config.ball_radius, (50, 150, 230))
     img = disk(img, d.xpos[self.palm_id], 0.02, (40, 40, 60))
@@ -174,19 +172,9 @@ class HandRelocateEnv(base.Env):
 
   # ---- helpers ----------------------------------------------------------------------------
   def _from_vector(self, vec, rng) -> base.State:
-    m = self.mj_model
-    nq, nv, nu = m.nq, m.nv, m.nu
-    d = mjx.make_data(self.mjx_model)
-    d = d.replace(qpos=vec[:nq], qvel=vec[nq:nq + nv], ctrl=vec[nq + nv:nq + nv + nu])
-    d = mjx.forward(self.mjx_model, d)
-    o = nq + nv + nu
+    d, o = common.data_from_vector(self.mj_model, self.mjx_model, vec)
     ps = {"data": d, "target": vec[o:o + 3], "hold": vec[o + 3].astype(jnp.int32)}
-    if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
-      rng = jax.random.key_data(rng)
-    metrics = self._metrics(ps)
-    return base.State(pipeline_state=ps, obs=self._obs(ps), reward=metrics["reward"],
-                      done=jnp.asarray(False), metrics=metrics,
-                      info={"step": jnp.asarray(0, jnp.int32), "rng": rng})
+    return base.initial_state(ps, self._obs(ps), self._metrics(ps), rng)
 
   def _metrics(self, ps) -> dict[str, jax.Array]:
     d = ps["data"]

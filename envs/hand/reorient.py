@@ -23,7 +23,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import base
-from envs.hand import relocate
+from envs.hand import common, relocate
 
 MOUNT_HEIGHT = 0.3
 # Fingers curled up a little so that the palm and fingers form a shallow cup around the cube.
@@ -175,10 +175,7 @@ class HandReorientEnv(base.Env):
     gx, gy = jnp.meshgrid(xs + CUBE_START_X, -xs)
     img = jnp.broadcast_to(jnp.asarray([40, 40, 60], jnp.uint8), (n, n, 3))
 
-    def disk(img, c, r, color):
-      mask = (gx - c[0]) ** 2 + (gy - c[1]) ** 2 <= r * r
-      return jnp.where(mask[..., None], jnp.asarray(color, jnp.uint8), img)
-
+    disk = lambda img, c, r, color: common.disk(img, gx, gy, c, r, color)
     cube = d.qpos[22:25]
     img = disk(img, cube, self.config.cube_half, (230, 130, 30))
     axis = d.xmat[-1][:2, 0]  # the cube is the last body
@@ -188,19 +185,9 @@ class HandReorientEnv(base.Env):
     return img
 
   def _from_vector(self, vec, rng) -> base.State:
-    m = self.mj_model
-    nq, nv, nu = m.nq, m.nv, m.nu
-    d = mjx.make_data(self.mjx_model)
-    d = d.replace(qpos=vec[:nq], qvel=vec[nq:nq + nv], ctrl=vec[nq + nv:nq + nv + nu])
-    d = mjx.forward(self.mjx_model, d)
-    o = nq + nv + nu
+    d, o = common.data_from_vector(self.mj_model, self.mjx_model, vec)
     ps = {"data": d, "target": vec[o:o + 4]}
-    if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
-      rng = jax.random.key_data(rng)
-    metrics = self._metrics(ps)
-    return base.State(pipeline_state=ps, obs=self._obs(ps), reward=metrics["reward"],
-                      done=jnp.asarray(False), metrics=metrics,
-                      info={"step": jnp.asarray(0, jnp.int32), "rng": rng})
+    return base.initial_state(ps, self._obs(ps), self._metrics(ps), rng)
 
   def _metrics(self, ps):
     d = ps["data"]
