@@ -47,11 +47,17 @@ def make_env(env, policy):
   if isinstance(env, str):
     name = env
     if keys:
+      kwargs = dict(render_size=policy.image_size)
+      if "image" in keys:
+        kwargs["image_obs"] = True
+      cameras = tuple(k[len("image_"):] for k in keys if k.startswith("image_"))
+      if cameras:   # ray-cast model cameras (the arm's 'top', 'front')
+        kwargs["cameras"] = cameras
       try:
-        env = envs.make(name, image_obs=True, render_size=policy.image_size)
+        env = envs.make(name, **kwargs)
       except ValueError as e:
         raise ValueError(f"the policy is conditioned on images {list(keys)} but env {name!r} "
-                         f"has no image observation (image_obs/render_size): {e}") from e
+                         f"has no such image observation (image_obs/cameras/render_size): {e}") from e
     else:
       env = envs.make(name)
   want = (policy.image_size, policy.image_size, 3)
@@ -165,18 +171,26 @@ def main(argv):
                  n_action=policy.chunk.n_action, compile_s=ev.compile_s, run_s=elapsed,
                  device=str(jax.devices()[0].device_kind), seed=FLAGS.seed)
   per_episode = {k: np.asarray(v).tolist() for k, v in result.items() if k != "trajectory"}
+  if hasattr(env, "rollout_modes"):  # which solution each rollout took (multimodal tasks)
+    modes = env.rollout_modes(result)
+    per_episode["mode"] = modes.pop("mode")
+    summary.update(modes)
   with open(os.path.join(out, "eval.json"), "w") as f:
     json.dump({"summary": summary, "episodes": per_episode}, f)
   if FLAGS.strip_episodes and hasattr(env, "render"):
     img = rollout_strip(env, policy, params, FLAGS.seed, FLAGS.strip_episodes, n_steps=FLAGS.steps or None)
     media.write_png(os.path.join(out, "rollouts.png"), img)
   print(format_table([summary]))
+  for k in ("mode_shares", "mode_shares_p2"):
+    if k in summary:
+      print(f"{k}: " + ", ".join(f"{n} {v:.3f}" for n, v in summary[k].items()))
   print(f"wrote {out}/eval.json")
 
 
 def format_table(rows: list[dict]) -> str:
   """A Markdown table of evaluation summaries (the report every result ends with)."""
   cols = [("policy", "policy"), ("n_episodes", "episodes"), ("mean_score", "mean max score"), ("mean_max_coverage", "mean max coverage"),
+          ("mean_max_p1", "p1"), ("mean_max_p2", "p2"),
           ("success_rate", "success"), ("mean_length", "mean length"),
           ("smoothness", "smoothness"), ("jerk", "jerk"), ("latency_ms", "chunk ms"),
           ("run_s", "eval s"),

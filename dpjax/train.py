@@ -351,8 +351,10 @@ def dataset_images(store, key: str, size: int, log=print, chunk: int = 512):
                        f"--render_size={size} needs uint8 ({size}, {size}, 3)")
     return stored
   env_name = store.meta.get("env", "")
-  if key != "image":
-    raise ValueError(f"dataset has no obs/{key} and only key 'image' can be rendered from states")
+  camera = key[len("image_"):] if key.startswith("image_") else None
+  if key != "image" and camera is None:
+    raise ValueError(f"dataset has no obs/{key}; only 'image' and 'image_<camera>' keys can be "
+                     f"rendered from states")
   if "state" not in store.data or env_name not in envs.registered():
     raise ValueError(f"--obs_keys has {key!r} but the dataset has no obs/{key} frames, and its "
                      f"env ({env_name or 'not recorded'}) and 'state' key (present: "
@@ -363,7 +365,16 @@ def dataset_images(store, key: str, size: int, log=print, chunk: int = 512):
   except ValueError as e:
     raise ValueError(f"env {env_name!r} cannot render {size} px images for --obs_keys={key}: "
                      f"{e}") from e
-  render = jax.jit(jax.vmap(lambda v: env.render(env.reset_to_state(v))))
+  if camera is None:
+    render = jax.jit(jax.vmap(lambda v: env.render(env.reset_to_state(v))))
+  elif hasattr(env, "render_camera"):
+    try:
+      env.render_camera(env.reset_to_state(jax.numpy.asarray(store.data["state"][0])), camera)
+    except ValueError as e:
+      raise ValueError(f"--obs_keys={key}: {e}") from e
+    render = jax.jit(jax.vmap(lambda v: env.render_camera(env.reset_to_state(v), camera)[0]))
+  else:
+    raise ValueError(f"--obs_keys={key}: env {env_name!r} has no cameras (only 'image')")
   states = np.asarray(store.data["state"], np.float32)
   t0 = _t.time()
   out = np.empty((len(states), size, size, 3), np.uint8)

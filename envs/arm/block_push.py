@@ -25,6 +25,8 @@ Observations (``State.obs``):
   'agent_pos'  [4]  TCP x, y, z and pad opening.
   'blocks'     [6]  block_a x, y, yaw, block_b x, y, yaw.
   'image'      [R, R, 3] uint8 top-down raster (only with ``image_obs``).
+  'image_<cam>' [R, R, 3] uint8 ray-cast view of model camera <cam> ('top', 'front'), for each
+                    name in ``cameras``.
 Zones are fixed, so they are not observed.
 
 Metrics: a block is *in* a zone when its centre is within ``zone_radius`` of the zone centre
@@ -90,6 +92,8 @@ class BlockPushConfig:
   # Compute obs['image'] every step, and the side (px) of it and of `render`.
   image_obs: bool = False
   render_size: int = 96
+  # Model cameras ('top', 'front') ray-cast every step into obs['image_<name>'] (envs/arm/camera.py).
+  cameras: tuple = ()
 
 
 class BlockPushEnv(common.ArmTask):
@@ -135,6 +139,7 @@ class BlockPushEnv(common.ArmTask):
     shapes = {"state": (17,), "agent_pos": (4,), "blocks": (6,)}
     if self.config.image_obs:
       shapes["image"] = (self.config.render_size, self.config.render_size, 3)
+    shapes.update(self._camera_shapes())
     return shapes
 
   @property
@@ -185,12 +190,45 @@ class BlockPushEnv(common.ArmTask):
     on_table = q[:, 2] < 1.5 * self.config.block_half
     return (d2 <= self.config.zone_radius ** 2) & on_table[:, None]
 
-  def _metrics(self, data):
+  def _metrics(self, data, step=None):
     z = self.in_zones(data)
     p1 = jnp.any(z)
     p2 = (z[0, 0] & z[1, 1]) | (z[0, 1] & z[1, 0])
     p1f, p2f = p1.astype(jnp.float32), p2.astype(jnp.float32)
-    return {"p1": p1f, "p2": p2f, "reward": 0.5 * (p1f + p2f), "success": p2f}
+    out = {"p1": p1f, "p2": p2f, "reward": 0.5 * (p1f + p2f), "success": p2f}
+    if step is not None:
+      # entry_<block><zone>: 1 - step / (L + 1) while the block is in the zone, else 0. The
+      # rollout keeps each metric's episode max, so these say which block entered which zone
+      # first (a larger max = an earlier entry): the mode of a policy's rollout, `rollout_modes`.
+      early = 1.0 - step.astype(jnp.float32) / (self.config.episode_length + 1.0)
+      for i, b in enumerate("ab"):
+        for j in range(2):
+          out[f"entry_{b}{j}"] = jnp.where(z[i, j], early, 0.0)
+    return out
+
+  MODE_NAMES = ("a->zone0 first", "a->zone1 first", "b->zone0 first", "b->zone1 first")
+
+  def rollout_modes(self, result) -> dict:
+    """The mode of each rollout from the episode maxima of the ``entry_*`` metrics, numbered as
+    the expert's ``episode_labels`` (``mode = 2 * first + zone_first``; first: 0 = block_a): the
+    block that entered a zone first and that zone; -1 where no block entered a zone. Returns
+    ``{'mode': [N] int, 'mode_shares': {name: share of all episodes}, 'mode_shares_p2': {...}
+    among the episodes that reached p2}``."""
+    e = np.stack([[np.asarray(result[f"max_entry_{b}{j}"], np.float64) for j in range(2)]
+                  for b in "ab"], 0)                        # [block, zone, N]
+    e = np.maximum(e, 0.0)                                  # -inf: never stepped
+    best_zone = e.argmax(1)                                 # [block, N]
+    entry = e.max(1)                                        # [block, N], 0 = never entered
+    first = np.where(entry[1] > entry[0], 1, 0)
+    zone = np.where(first == 1, best_zone[1], best_zone[0])
+    mode = np.where(entry.max(0) > 0, 2 * first + zone, -1)
+    p2 = np.asarray(result["max_p2"]) > 0
+
+    def shares(mask):
+      n = max(int(mask.sum()), 1)
+      return {name: float(np.sum(mask & (mode == k)) / n) for k, name in enumerate(self.MODE_NAMES)}
+    return {"mode": mode.tolist(), "mode_shares": shares(np.ones_like(p2)),
+            "mode_shares_p2": shares(p2)}
 
   def _obs(self, data):
     q, tcp, width = self._proprio(data)
@@ -200,6 +238,7 @@ class BlockPushEnv(common.ArmTask):
            "agent_pos": jnp.concatenate([tcp, width]), "blocks": blocks}
     if self.config.image_obs:
       obs["image"] = self._render(data)
+    obs.update(self._camera_obs(data))
     return obs
 
   def _render(self, data):

@@ -18,6 +18,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import base
+from envs.arm import camera as camera_lib
 from envs.arm import robot as robot_lib
 
 
@@ -76,6 +77,23 @@ class ArmTask(base.Env):
   def _finish_init(self):
     m = self.robot.mj_model
     self.nq, self.nv, self.nu = int(m.nq), int(m.nv), int(m.nu)
+    self._cameras = {name: camera_lib.RayCamera(m, self.robot.model, name, self.config.render_size)
+                     for name in self.config.cameras}
+
+  # ---- ray-cast camera images (envs/arm/camera.py) -------------------------------------------
+  def _camera_shapes(self) -> dict[str, tuple[int, ...]]:
+    s = self.config.render_size
+    return {f"image_{name}": (s, s, 3) for name in self._cameras}
+
+  def _camera_obs(self, data) -> dict[str, jax.Array]:
+    return {f"image_{name}": cam.render(data)[0] for name, cam in self._cameras.items()}
+
+  def render_camera(self, state: base.State, name: str):
+    """(uint8 [S, S, 3] colour, float32 [S, S] depth in m) of camera `name` ('top', 'front')
+    ray-cast at ``render_size``; any model camera works, not only those in ``cameras``."""
+    cam = self._cameras.get(name) or camera_lib.RayCamera(
+        self.robot.mj_model, self.robot.model, name, self.config.render_size)
+    return cam.render(state.pipeline_state)
 
   # ---- interface -------------------------------------------------------------------------
   @property
@@ -127,14 +145,14 @@ class ArmTask(base.Env):
   def _initial_state(self, data, rng) -> base.State:
     if jnp.issubdtype(rng.dtype, jax.dtypes.prng_key):
       rng = jax.random.key_data(rng)
-    metrics = self._metrics(data)
+    metrics = self._metrics(data, jnp.asarray(0, jnp.int32))
     return base.State(pipeline_state=data, obs=self._obs(data), reward=metrics["reward"],
                       done=jnp.asarray(False), metrics=metrics,
                       info={"step": jnp.asarray(0, jnp.int32), "rng": rng})
 
   def _advance(self, state: base.State, data) -> base.State:
     step = state.info["step"] + 1
-    metrics = self._metrics(data)
+    metrics = self._metrics(data, step)
     done = step >= self.config.episode_length
     if self.config.terminate_on_success:
       done = done | (metrics["success"] > 0)

@@ -36,6 +36,11 @@
     <flag eulerdamp="disable" limit="disable"/>
   </option>
 
+  <!-- Unused by the geoms: mjx.ray (envs/arm/camera.py) indexes mat_rgba, which needs nmat >= 1. -->
+  <asset>
+    <material name="unused" rgba="1 1 1 1"/>
+  </asset>
+
   <default>
     <joint armature="0.1" damping="0"/>
     <geom contype="0" conaffinity="0" group="1" density="0"/>

@@ -20,6 +20,8 @@ Observations (``State.obs``):
   'cube'       [4]  cube x, y, z, yaw.
   'pad'        [2]  pad centre x, y.
   'image'      [R, R, 3] uint8 top-down raster (only with ``image_obs``).
+  'image_<cam>' [R, R, 3] uint8 ray-cast view of model camera <cam> ('top', 'front'), for each
+                    name in ``cameras``.
 
 Metrics:
   'on_pad'   the cube's centre is within the pad's extent (|dx|, |dy| <= pad_half) and it rests
@@ -83,6 +85,8 @@ class PickPlaceConfig:
   # Compute obs['image'] every step, and the side (px) of it and of `render`.
   image_obs: bool = False
   render_size: int = 96
+  # Model cameras ('top', 'front') ray-cast every step into obs['image_<name>'] (envs/arm/camera.py).
+  cameras: tuple = ()
 
 
 class PickPlaceEnv(common.ArmTask):
@@ -124,6 +128,7 @@ class PickPlaceEnv(common.ArmTask):
     shapes = {"state": (17,), "agent_pos": (4,), "cube": (4,), "pad": (2,)}
     if self.config.image_obs:
       shapes["image"] = (self.config.render_size, self.config.render_size, 3)
+    shapes.update(self._camera_shapes())
     return shapes
 
   @property
@@ -191,7 +196,8 @@ class PickPlaceEnv(common.ArmTask):
     q = data.qpos[9:16]
     return jnp.concatenate([q[:3], common.quat_yaw(q[3:7])[None]])
 
-  def _metrics(self, data):
+  def _metrics(self, data, step=None):
+    del step
     c = self.config
     cube = data.qpos[9:12]
     speed = jnp.linalg.norm(data.qvel[9:12])
@@ -213,6 +219,7 @@ class PickPlaceEnv(common.ArmTask):
            "agent_pos": jnp.concatenate([tcp, width]), "cube": cube, "pad": pad}
     if self.config.image_obs:
       obs["image"] = self._render(data)
+    obs.update(self._camera_obs(data))
     return obs
 
   def _render(self, data):

@@ -137,6 +137,35 @@ def test_block_push_mjx_shapes_metrics_and_twin(push):
   assert np.any(np.all(img == [215, 50, 50], -1)) and np.any(np.all(img == [50, 75, 215], -1))
 
 
+def test_block_push_rollout_modes_from_entry_metrics(push):
+  """The mode of a rollout (which block reached which zone first) is recovered from the episode
+  maxima of the step-stamped entry metrics, as the batched rollout keeps them."""
+  env = push["env"]
+  s = _rts(push["rts"], _push_states(env))   # layouts: none / a in z1 / a z1 + b z0 / both z0
+  met = jax.jit(jax.vmap(env._metrics))
+  data = s.pipeline_state
+
+  def frame(layout, step):
+    one = jax.tree.map(lambda x: x[layout:layout + 1], data)
+    return {k: float(v[0]) for k, v in met(one, jnp.asarray([step], jnp.int32)).items()}
+
+  episodes = [[frame(1, 4), frame(2, 8)],     # a -> zone 1 first, then b -> zone 0: mode 1, p2
+              [frame(0, 3), frame(3, 6)],     # both into zone 0 at once: a first (tie), mode 0
+              [frame(0, 2), frame(0, 9)]]     # nothing entered: -1
+  result = {f"max_{k}": np.array([max(f[k] for f in ep) for ep in episodes])
+            for k in episodes[0][0]}
+  # b first (synthetic maxima): b entered zone 1 at step 3, a entered zone 0 at step 7.
+  L = env.config.episode_length + 1.0
+  extra = dict(max_entry_a0=1 - 7 / L, max_entry_a1=0.0, max_entry_b0=0.0, max_entry_b1=1 - 3 / L,
+               max_p2=1.0)
+  result = {k: np.append(v, extra.get(k, 0.0)) for k, v in result.items()}
+  np.testing.assert_array_equal(result["max_p2"], [1, 0, 0, 1])
+  out = env.rollout_modes(result)
+  assert out["mode"] == [1, 0, -1, 3]
+  assert out["mode_shares"] == dict(zip(env.MODE_NAMES, [0.25, 0.25, 0.0, 0.25]))
+  assert out["mode_shares_p2"] == dict(zip(env.MODE_NAMES, [0.0, 0.5, 0.0, 0.5]))
+
+
 def test_pick_place_mjx_shapes_metrics_and_twin(pick):
   env, runner = pick["env"], pick["runner"]
   c = env.config

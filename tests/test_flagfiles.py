@@ -1,0 +1,43 @@
+"""Every training flagfile in experiments/ is valid as shipped: it parses with dpjax.train's own
+flags, the trainer's structural checks accept it, and the env it evaluates in exists and gives
+every observation key it conditions on, at the image size it trains at."""
+import glob
+import os
+
+import pytest
+
+import envs
+from launch import grid
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+TRAIN_FLAGFILES = sorted(p for p in glob.glob(os.path.join(ROOT, "experiments", "*.flags"))
+                         if "python -m dpjax.main" not in open(p).read())
+
+
+def test_found_the_flagfiles():
+  names = {os.path.basename(p) for p in TRAIN_FLAGFILES}
+  assert {"pusht_state.flags", "pusht_image.flags", "arm_block_push_state.flags",
+          "arm_block_push_image.flags", "hand_relocate_state_bc.flags"} <= names
+  assert "pusht_quickstart.flags" not in names            # a dpjax.main flagfile
+
+
+@pytest.mark.parametrize("path", TRAIN_FLAGFILES, ids=os.path.basename)
+def test_flagfile_is_a_valid_training_config(path, monkeypatch):
+  monkeypatch.chdir(ROOT)                                  # nested --flagfile paths are relative
+  cfg = grid._train_flag_values([f"--flagfile={path}"], os.path.basename(path))
+  assert grid._trainer_rejects(cfg) is None
+  assert cfg.eval_env in envs.registered()
+  overrides = {}
+  image_keys = [k for k in cfg.obs_keys if k.startswith("image")]
+  if image_keys:
+    overrides["render_size"] = cfg.render_size
+    if "image" in image_keys:
+      overrides["image_obs"] = True
+    cams = tuple(k[len("image_"):] for k in image_keys if k != "image")
+    if cams:
+      overrides["cameras"] = cams
+  shapes = envs.make(cfg.eval_env, **overrides).observation_shapes
+  for k in cfg.obs_keys:
+    assert k in shapes, (k, sorted(shapes))
+  for k in image_keys:
+    assert shapes[k] == (cfg.render_size, cfg.render_size, 3)
