@@ -144,13 +144,13 @@ def sweep(checkpoint: str, env, episodes: int, steps, samplers, n_actions, seed:
   import jax
   import envs
   from dpjax import checkpoint as ckpt_lib, latency, policy as policy_lib, rollout as rollout_lib
-  from dpjax.eval import Evaluator
+  from dpjax.eval import Evaluator, make_env
   policy, params, meta = policy_lib.load(checkpoint, use_ema=use_ema)
   points = plan(policy, steps, samplers, n_actions)
   env_name = env or meta.get("dataset_meta", {}).get("env") or meta["config"].get("eval_env")
   if not env_name:
     raise SweepError("cannot tell which env to use: pass --env")
-  env_obj = envs.make(env_name)
+  env_obj = make_env(env_name, policy)   # with the image observations an image policy needs
   n_steps = int(episode_steps or env_obj.episode_length)
   os.makedirs(out, exist_ok=True)
   path = os.path.join(out, "sweep.json")

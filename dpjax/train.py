@@ -368,10 +368,9 @@ def dataset_images(store, key: str, size: int, log=print, chunk: int = 512):
   if camera is None:
     render = jax.jit(jax.vmap(lambda v: env.render(env.reset_to_state(v))))
   elif hasattr(env, "render_camera"):
-    try:
-      env.render_camera(env.reset_to_state(jax.numpy.asarray(store.data["state"][0])), camera)
-    except ValueError as e:
-      raise ValueError(f"--obs_keys={key}: {e}") from e
+    if camera not in getattr(env, "camera_names", (camera,)):
+      raise ValueError(f"--obs_keys={key}: env {env_name!r} has no camera {camera!r}; cameras: "
+                       f"{list(env.camera_names)}")
     render = jax.jit(jax.vmap(lambda v: env.render_camera(env.reset_to_state(v), camera)[0]))
   else:
     raise ValueError(f"--obs_keys={key}: env {env_name!r} has no cameras (only 'image')")

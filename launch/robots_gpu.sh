@@ -10,6 +10,7 @@
 # Up to seven processes share the GPU: their compilations overlap on the host's cores and no
 # single one fills the GPU. Training runs a fixed STEPS (the cosine schedule ends there; BC:
 # BC_STEPS) under a TIME_LIMIT cap, so the policies do not depend on how fast the card is.
+# PHYSICS=last moves step 1 after step 2.
 set -uo pipefail
 out=${OUT:-runs/robots}
 py=${PYTHON:-python}
@@ -26,11 +27,16 @@ task() {
   stage "$1" dp & stage "$1" bc & wait
   stage "$1" dp_eval & stage "$1" bc_eval & wait
 }
-for t in hand_relocate arm_block_push; do
-  mkdir -p "$out/$t"
-  timeout "${ENV_TIMEOUT:-100}" $py -m dpjax.bench --what=env --env=$t --batches=1024,8192 \
-    --env_steps=20 --iters=2 --json="$out/$t/env.json" 2>&1 | grep '^|' | tee "$out/$t/env.md"
-done
+physics() {
+  for t in hand_relocate arm_block_push; do
+    mkdir -p "$out/$t"
+    timeout "${ENV_TIMEOUT:-100}" $py -m dpjax.bench --what=env --env=$t --batches=1024,8192 \
+      --env_steps=20 --iters=2 --json="$out/$t/env.json" 2>&1 | grep '^|' | tee "$out/$t/env.md"
+  done
+}
+# PHYSICS=last: the physics rows after the pipelines (still alone on the GPU), so a call cut short
+# loses them rather than the policies.
+[ "${PHYSICS:-first}" = first ] && physics
 for t in $tasks; do mkdir -p "$out/$t"; task "$t" & done
 mkdir -p "$out/hand_reorient"
 timeout "${MPC_TIMEOUT:-300}" $py -m dpjax.collect --env=hand_reorient --episodes=16 --batch=16 \
@@ -38,4 +44,5 @@ timeout "${MPC_TIMEOUT:-300}" $py -m dpjax.collect --env=hand_reorient --episode
 echo "hand_reorient mpc: $(tail -2 "$out/hand_reorient/collect.log" | head -1)"
 cp runs/hand_reorient_mpc16/meta.json "$out/hand_reorient/meta.json" 2>/dev/null
 wait
+[ "${PHYSICS:-first}" = last ] && physics
 for f in "$out"/*/*_eval.log; do echo "== $f"; grep '^|\|mode_shares' "$f"; done

@@ -88,6 +88,12 @@ class ArmTask(base.Env):
   def _camera_obs(self, data) -> dict[str, jax.Array]:
     return {f"image_{name}": cam.render(data)[0] for name, cam in self._cameras.items()}
 
+  @property
+  def camera_names(self) -> tuple[str, ...]:
+    """The model's cameras (any of them can be rendered, or listed in ``cameras``)."""
+    m = self.robot.mj_model
+    return tuple(m.camera(i).name for i in range(m.ncam))
+
   def render_camera(self, state: base.State, name: str):
     """(uint8 [S, S, 3] colour, float32 [S, S] depth in m) of camera `name` ('top', 'front')
     ray-cast at ``render_size``; any model camera works, not only those in ``cameras``."""
