@@ -36,6 +36,18 @@ def define_flags():
   flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls behind latency_ms")
 
 
+def image_env_config(image_keys, size: int) -> dict:
+  """Env config overrides that give the image observations `image_keys` at `size` px: Push-T's
+  and the arm's raster 'image' (image_obs) and the arm's ray-cast 'image_<camera>' (cameras)."""
+  config = dict(render_size=int(size))
+  if "image" in image_keys:
+    config["image_obs"] = True
+  cameras = tuple(k[len("image_"):] for k in image_keys if k.startswith("image_"))
+  if cameras:
+    config["cameras"] = cameras
+  return config
+
+
 def make_env(env, policy):
   """The env (name or instance) a policy is evaluated in, checked against what it observes.
 
@@ -47,14 +59,8 @@ def make_env(env, policy):
   if isinstance(env, str):
     name = env
     if keys:
-      kwargs = dict(render_size=policy.image_size)
-      if "image" in keys:
-        kwargs["image_obs"] = True
-      cameras = tuple(k[len("image_"):] for k in keys if k.startswith("image_"))
-      if cameras:   # ray-cast model cameras (the arm's 'top', 'front')
-        kwargs["cameras"] = cameras
       try:
-        env = envs.make(name, **kwargs)
+        env = envs.make(name, **image_env_config(keys, policy.image_size))
       except ValueError as e:
         raise ValueError(f"the policy is conditioned on images {list(keys)} but env {name!r} "
                          f"has no such image observation (image_obs/cameras/render_size): {e}") from e

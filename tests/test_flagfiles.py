@@ -7,6 +7,7 @@ import os
 import pytest
 
 import envs
+from dpjax import eval as eval_lib
 from launch import grid
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -27,15 +28,8 @@ def test_flagfile_is_a_valid_training_config(path, monkeypatch):
   cfg = grid._train_flag_values([f"--flagfile={path}"], os.path.basename(path))
   assert grid._trainer_rejects(cfg) is None
   assert cfg.eval_env in envs.registered()
-  overrides = {}
   image_keys = [k for k in cfg.obs_keys if k.startswith("image")]
-  if image_keys:
-    overrides["render_size"] = cfg.render_size
-    if "image" in image_keys:
-      overrides["image_obs"] = True
-    cams = tuple(k[len("image_"):] for k in image_keys if k != "image")
-    if cams:
-      overrides["cameras"] = cams
+  overrides = eval_lib.image_env_config(image_keys, cfg.render_size) if image_keys else {}
   shapes = envs.make(cfg.eval_env, **overrides).observation_shapes
   for k in cfg.obs_keys:
     assert k in shapes, (k, sorted(shapes))

@@ -60,7 +60,7 @@ from envs.arm import robot as robot_lib
 
 
 @dataclasses.dataclass(frozen=True)
-class BlockPushConfig:
+class BlockPushConfig(common.ImageConfig):
   """arm_block_push configuration."""
   # Control steps per episode (10 Hz); `done` becomes True at this step.
   episode_length: int = 200
@@ -89,11 +89,6 @@ class BlockPushConfig:
   y_abs: float = 0.35
   # TCP position of the start posture (m): above the table centre, clear of the blocks.
   start_tcp: tuple = (0.45, 0.0, 0.12)
-  # Compute obs['image'] every step, and the side (px) of it and of `render`.
-  image_obs: bool = False
-  render_size: int = 96
-  # Model cameras ('top', 'front') ray-cast every step into obs['image_<name>'] (envs/arm/camera.py).
-  cameras: tuple = ()
 
 
 class BlockPushEnv(common.ArmTask):

@@ -11,6 +11,8 @@
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -65,6 +67,16 @@ def solve_posture(robot: robot_lib.Robot, tcp_target, yaw: float = 0.0, iters: i
     q = np.clip(q + dq + null @ (0.1 * (robot_lib.HOME - q)), robot_lib.ARM_LOWER,
                 robot_lib.ARM_UPPER)
   return q.astype(np.float32)
+
+
+@dataclasses.dataclass(frozen=True)
+class ImageConfig:
+  """The image settings every arm task's config has (its fields come first in the task config)."""
+  # Compute obs['image'] every step, and the side (px) of it, of `render` and of the cameras.
+  image_obs: bool = False
+  render_size: int = 96
+  # Model cameras ('top', 'front') ray-cast every step into obs['image_<name>'] (envs/arm/camera.py).
+  cameras: tuple = ()
 
 
 class ArmTask(base.Env):

@@ -51,7 +51,7 @@ from envs.arm import robot as robot_lib
 
 
 @dataclasses.dataclass(frozen=True)
-class PickPlaceConfig:
+class PickPlaceConfig(common.ImageConfig):
   """arm_pick_place configuration."""
   # Control steps per episode (10 Hz); `done` becomes True at this step.
   episode_length: int = 100
@@ -82,11 +82,6 @@ class PickPlaceConfig:
   y_abs: float = 0.35
   # TCP position of the start posture (m), gripper open.
   start_tcp: tuple = (0.45, 0.0, 0.15)
-  # Compute obs['image'] every step, and the side (px) of it and of `render`.
-  image_obs: bool = False
-  render_size: int = 96
-  # Model cameras ('top', 'front') ray-cast every step into obs['image_<name>'] (envs/arm/camera.py).
-  cameras: tuple = ()
 
 
 class PickPlaceEnv(common.ArmTask):
