@@ -78,9 +78,18 @@ def _read_json(path: str):
 
 
 # ============================================================================ grids
-def _resolve(path: str, base: str) -> str:
-  """Manifest paths are absolute, or relative to the grid directory (else to the cwd)."""
+def _resolve(path: str, base: str, recorded_base: str | None = None) -> str:
+  """Manifest paths are absolute, or relative to the grid directory (else to the cwd).
+
+  An absolute path under the grid directory the manifest was written in (`recorded_base`) is
+  re-rooted at `base` when it is not there any more, so a grid copied off the machine that ran
+  it (a cluster, a GPU box) still reports.
+  """
   if os.path.isabs(path):
+    if recorded_base and not os.path.exists(path):
+      rel = os.path.relpath(path, recorded_base)
+      if not rel.startswith(os.pardir):
+        return os.path.join(base, rel)
     return path
   cand = os.path.join(base, path)
   if os.path.exists(cand) or not os.path.exists(os.path.abspath(path)):
@@ -88,14 +97,15 @@ def _resolve(path: str, base: str) -> str:
   return os.path.abspath(path)
 
 
-def _sweep_latency(run: dict, summary: dict, base: str) -> float | None:
+def _sweep_latency(run: dict, summary: dict, base: str,
+                   recorded_base: str | None = None) -> float | None:
   """latency_ms of the matching point of a sweep.json next to the run, if there is one."""
   setting = {k: summary.get(k, run.get("overrides", {}).get(k))
              for k in ("sampler", "num_inference_steps", "n_action")}
   dirs = []
   for key in ("eval_dir", "workdir"):
     if run.get(key):
-      d = _resolve(run[key], base)
+      d = _resolve(run[key], base, recorded_base)
       dirs += [d, os.path.join(d, "sweep"), os.path.join(os.path.dirname(d), "sweep")]
   for d in dirs:
     path = os.path.join(d, "sweep.json")
@@ -119,6 +129,7 @@ def load_grid(grid_dir: str) -> dict:
     raise ReportError(f"cannot read {grid_dir}/manifest.json ({e})")
   if not isinstance(manifest.get("runs"), list) or not isinstance(manifest.get("axes"), dict):
     raise ReportError(f"{grid_dir}/manifest.json has no 'runs' list or 'axes' dict")
+  recorded = manifest.get("grid_dir")
   runs = []
   for i, run in enumerate(manifest["runs"]):
     name = run.get("name", f"run {i}")
@@ -126,14 +137,14 @@ def load_grid(grid_dir: str) -> dict:
     if not run.get("eval_dir"):
       entry["reason"] = "no eval_dir in the manifest"
     else:
-      path = os.path.join(_resolve(run["eval_dir"], grid_dir), "eval.json")
+      path = os.path.join(_resolve(run["eval_dir"], grid_dir, recorded), "eval.json")
       try:
         summary = _read_json(path).get("summary")
         if not isinstance(summary, dict):
           entry["reason"] = f"{path} has no summary"
         else:
           if summary.get("latency_ms") is None:
-            lat = _sweep_latency(run, summary, grid_dir)
+            lat = _sweep_latency(run, summary, grid_dir, recorded)
             summary = dict(summary, latency_ms=lat) if lat is not None else summary
           entry["summary"] = summary
       except FileNotFoundError:

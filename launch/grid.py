@@ -34,6 +34,7 @@ CUDA_VISIBLE_DEVICES), the SLURM one as one `sbatch --array` job over the runs s
 
 Status of a run, from its directory (nothing else needs to survive a crash):
   finished  eval.json exists (for the final checkpoint) and the last checkpoint's step == num_steps
+            (or the checkpoints were deleted after a finished attempt evaluated step num_steps)
   trained   training done, evaluation missing (or stale, or failed: then `failed`)
   partial   checkpoints exist, training not done (preempted, --time_limit, SIGTERM, killed)
   pending   nothing yet
@@ -644,8 +645,12 @@ def run_status(run: dict, slurm: dict | None = None) -> dict:
   """{'status', 'step', 'detail', ...} of one manifest run, from its directory (+ squeue)."""
   step = latest_step(run["workdir"])
   rec = read_record(run)
-  trained = step is not None and step >= run["num_steps"]
   summary = _eval_summary(run)
+  pruned = (step is None and summary is not None and rec.get("state") == "finished"
+            and rec.get("eval_step") == run["num_steps"])
+  if pruned:  # finished, then its checkpoints were deleted to free disk: the results stand
+    step = rec["eval_step"]
+  trained = step is not None and step >= run["num_steps"]
   evaluated = run.get("eval_cmd") is None or (
       summary is not None and rec.get("eval_step", step) == step)
   status = ("finished" if trained and evaluated else "trained" if trained
@@ -673,6 +678,8 @@ def run_status(run: dict, slurm: dict | None = None) -> dict:
     detail = f"stopped ({rec.get('reason', '')}); launch again to resume"
   if queued is not None and status not in ("finished", "running"):
     status, detail = "queued", f"slurm task {queued[1]} {queued[0].lower()}"
+  if pruned and status == "finished":
+    detail = "checkpoints removed; results kept"
   return _row(run, status, step, detail, summary if evaluated else None)
 
 

@@ -10,7 +10,10 @@
 # Up to seven processes share the GPU: their compilations overlap on the host's cores and no
 # single one fills the GPU. Training runs a fixed STEPS (the cosine schedule ends there; BC:
 # BC_STEPS) under a TIME_LIMIT cap, so the policies do not depend on how fast the card is.
-# PHYSICS=last moves step 1 after step 2.
+# PHYSICS=last moves step 1 after step 2, PHYSICS=skip leaves it out. TASKS may include
+# hand_reorient (its demos come from the MPC expert); MPC_EPISODES=0 skips the 16-episode MPC run.
+#   PHYSICS=skip TASKS="arm_block_push hand_relocate hand_reorient" MPC_EPISODES=0 \
+#     STEPS=12000 BC_STEPS=8000 TIME_LIMIT=330 bash launch/robots_gpu.sh
 set -uo pipefail
 out=${OUT:-runs/robots}
 py=${PYTHON:-python}
@@ -38,11 +41,15 @@ physics() {
 # loses them rather than the policies.
 [ "${PHYSICS:-first}" = first ] && physics
 for t in $tasks; do mkdir -p "$out/$t"; task "$t" & done
-mkdir -p "$out/hand_reorient"
-timeout "${MPC_TIMEOUT:-300}" $py -m dpjax.collect --env=hand_reorient --episodes=16 --batch=16 \
-  --keep_failures --out=runs/hand_reorient_mpc16 2>&1 | grep -v -i warp > "$out/hand_reorient/collect.log"
-echo "hand_reorient mpc: $(tail -2 "$out/hand_reorient/collect.log" | head -1)"
-cp runs/hand_reorient_mpc16/meta.json "$out/hand_reorient/meta.json" 2>/dev/null
+mpc=${MPC_EPISODES:-16}
+if [ "$mpc" -gt 0 ]; then
+  mkdir -p "$out/hand_reorient_mpc"
+  timeout "${MPC_TIMEOUT:-300}" $py -m dpjax.collect --env=hand_reorient --episodes=$mpc \
+    --batch=$mpc --keep_failures --out=runs/hand_reorient_mpc$mpc 2>&1 | grep -v -i warp \
+    > "$out/hand_reorient_mpc/collect.log"
+  echo "hand_reorient mpc: $(tail -2 "$out/hand_reorient_mpc/collect.log" | head -1)"
+  cp runs/hand_reorient_mpc$mpc/meta.json "$out/hand_reorient_mpc/meta.json" 2>/dev/null
+fi
 wait
 [ "${PHYSICS:-first}" = last ] && physics
 for f in "$out"/*/*_eval.log; do echo "== $f"; grep '^|\|mode_shares' "$f"; done

@@ -296,9 +296,12 @@ def test_local_grid_runs_then_skips_reevaluates_and_resumes(tmp_path, jax_cache)
 
   # 3. One run loses its evaluation; another is cut back to what a kill between its step-1 and
   # step-2 checkpoints leaves. Only the first is evaluated; the second resumes, then evaluates.
+  # A third has its checkpoints deleted after it finished: its results stand, nothing reruns.
   evaluated, resumed = m["runs"][1], m["runs"][2]
   shutil.rmtree(evaluated["eval_dir"])
   shutil.rmtree(os.path.join(resumed["workdir"], "checkpoints", "2"))
+  shutil.rmtree(os.path.join(m["runs"][3]["workdir"], "checkpoints"))
+  assert grid.grid_status(str(g))[3]["detail"] == "checkpoints removed; results kept"
   st = {row["name"]: row["status"] for row in grid.grid_status(str(g))}
   assert st == {names[0]: "finished", names[1]: "trained", names[2]: "partial",
                 names[3]: "finished"}

@@ -327,6 +327,25 @@ def test_grid_report_means_stds_best_and_missing(tmp_path):
   assert not os.path.exists(os.path.join(out, "success_vs_n_obs.png"))  # not a swept axis
 
 
+def test_grid_report_follows_a_moved_grid_with_absolute_paths(tmp_path):
+  """launch/grid.py writes absolute paths; a grid copied off the machine that ran it reports."""
+  import json
+  import shutil
+  from dpjax import report
+  grid = _make_grid(str(tmp_path / "ran_here"))
+  with open(os.path.join(grid, "manifest.json")) as f:
+    m = json.load(f)
+  m["grid_dir"] = grid
+  for run in m["runs"]:
+    run["eval_dir"] = os.path.join(grid, run["eval_dir"])
+  _write_json(os.path.join(grid, "manifest.json"), m)
+  before = report.report(grid)
+  moved = str(tmp_path / "copied" / "grid")
+  shutil.move(grid, moved)
+  assert report.report(moved) == before
+  assert sum(r["summary"] is not None for r in report.load_grid(moved)["runs"]) == 11
+
+
 def _make_sweep(root):
   points = []
   for sampler, succ in [("ddim", [0.1, 0.5, 0.6]), ("ddpm", [0.0, 0.2, 0.7])]:

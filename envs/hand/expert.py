@@ -3,17 +3,27 @@
 Implements the policy interface of `dpjax.rollout` (``init(env_state)``,
 ``act(None, pstate, env_state, rng)``, batched over episodes), pure JAX.
 
-Phases, by control step (20 Hz):
-1. approach (``t < t_descend``): the grasp point (a fixed point under the palm, ``GRASP_OFFSET``
-   in the palm frame) goes 10 cm above the ball's initial position, hand open (thumb turned out);
-2. descend (``t < t_close``): the grasp point goes to the ball's initial centre;
-3. close (``t < t_lift``): the fingers move to ``GRASP_POSE`` over ``close_steps`` control steps
-   and hold. The palm target stays where the ball *was*: following the ball as the fingers nudge
-   it would make the hand chase it across the table;
-4. lift (``t < t_carry``): the wrist rises at ``lift_speed``;
+Phases; each ends when the *observed* state says it is done, not at a fixed control step:
+1. approach: the grasp point (a fixed point under the palm, ``GRASP_OFFSET`` in the palm frame)
+   goes ``hover`` above the ball's initial position, hand open (thumb turned out), the wrist
+   turning to the episode's yaw; done when the wrist joints are within ``reach_tol`` (and
+   ``yaw_tol``) of that pose;
+2. descend: the grasp point goes to the ball's initial centre; done when reached (``reach_tol``);
+3. close: the fingers move to ``GRASP_POSE`` over ``close_steps`` control steps, then hold for
+   ``settle_steps``. The palm target stays where the ball *was*: following the ball as the
+   fingers nudge it would make the hand chase it across the table;
+4. lift: the wrist rises at ``lift_speed`` to ``lift_height``;
 5. carry: each step the palm is commanded to ``target + (palm - ball)``, i.e. wherever puts the
    ball on the target if the grasp stays rigid, at most ``carry_speed`` per axis per step.
 The wrist commands are rate-limited (``approach_speed``), so actions are smooth.
+
+Why state-triggered phases: an expert that waits for fixed control steps (the first version
+hovered ~15 steps above the ball and ~15 at it) produces long stretches where the observation
+stands still while the next action depends on the hidden clock. A policy conditioned on the last
+few observations cannot tell those frames apart; trained on 200 such demos, both a diffusion
+policy and BC hovered and never grasped (0 of 500, BENCHMARKS.md). Triggering on the observed
+state keeps the demonstrations (nearly) a function of what the policy sees; the only hidden
+counter left is the finger ramp, whose progress the finger joints show.
 
 ``GRASP_POSE`` was solved once on the host (damped least squares on the fingertip sites) so that
 the fingertips aim just past the ball's centre from the front and the thumb from behind and
@@ -38,15 +48,15 @@ GRASP_OFFSET = np.array([0.09, 0.015, -0.045], np.float32)
 GRASP_POSE = np.array([-0.349, -0.013, 1.343, 1.15, 0.0, 0.009, 1.382, 1.167,
                        0.349, -0.013, 1.343, 1.15, 1.396, 1.163, 0.507, 1.371], np.float32)
 YAW_MODES = np.array([-np.pi / 2, 0.0, np.pi / 2], np.float32)
+APPROACH, DESCEND, CLOSE, LIFT, CARRY = range(5)
 
 
 @dataclasses.dataclass(frozen=True)
 class RelocateExpertConfig:
-  t_descend: int = 30         # control step at which the descent starts
-  t_close: int = 50           # ... the fingers start closing
-  t_lift: int = 80            # ... the lift starts
-  t_carry: int = 100          # ... the carry starts
+  reach_tol: float = 0.01     # m: wrist joints this close to the phase's goal end approach/descent
+  yaw_tol: float = 0.05       # rad: wrist yaw this close to the episode's yaw ends the approach
   close_steps: int = 12       # control steps to go from open to GRASP_POSE
+  settle_steps: int = 6       # control steps holding GRASP_POSE before the lift
   hover: float = 0.1          # m above the ball during the approach
   approach_speed: float = 0.02  # m per control step (0.4 m/s), per axis
   lift_speed: float = 0.01    # m per control step
@@ -73,10 +83,12 @@ class RelocateExpert:
   def init(self, env_state):
     d = env_state.pipeline_state["data"]
     b = d.qpos.shape[0]
-    # t: control steps taken; ball0: the ball's position at the first act; cmd: last action;
+    # t: control steps taken; phase: APPROACH..CARRY; k: steps in the current phase;
+    # ball0: the ball's position at the first act; cmd: last action;
     # yaw/mode: the episode's approach (drawn on the first act).
-    return dict(t=jnp.zeros((b,), jnp.int32), ball0=d.qpos[:, 22:25], cmd=d.ctrl,
-                yaw=jnp.zeros((b,), jnp.float32), mode=jnp.zeros((b,), jnp.int32))
+    zeros = jnp.zeros((b,), jnp.int32)
+    return dict(t=zeros, phase=zeros, k=zeros, ball0=d.qpos[:, 22:25], cmd=d.ctrl,
+                yaw=jnp.zeros((b,), jnp.float32), mode=zeros)
 
   def act(self, params, pstate, env_state, rng):
     del params
@@ -84,15 +96,15 @@ class RelocateExpert:
     d = ps["data"]
     keys = jax.random.split(rng, d.qpos.shape[0])
     palm = d.xpos[:, self.env.palm_id]
-    return jax.vmap(self._act_one)(pstate, d.qpos[:, 22:25], palm, ps["target"], keys)
+    return jax.vmap(self._act_one)(pstate, d.qpos[:, :relocate.N_HAND], d.qpos[:, 22:25], palm,
+                                   ps["target"], keys)
 
   def episode_labels(self, pstate):
     return {"approach": pstate["mode"]}
 
-  def _act_one(self, ps, ball, palm, target, key):
+  def _act_one(self, ps, joints, ball, palm, target, key):
     c = self.config
-    t = ps["t"]
-    first = t == 0
+    first = ps["t"] == 0
     k_mode, k_jit = jax.random.split(key)
     mode = jnp.where(first, jax.random.randint(k_mode, (), 0, 3), ps["mode"])
     yaw = jnp.where(first, jnp.asarray(YAW_MODES)[mode]
@@ -101,24 +113,35 @@ class RelocateExpert:
     ball0 = jnp.where(first, ball, ps["ball0"])
     cmd = ps["cmd"]
     offset = _rz(yaw) @ jnp.asarray(GRASP_OFFSET)
-
-    # Wrist position target per phase.
     above = ball0 + jnp.array([0.0, 0.0, c.hover]) - offset
     at_ball = ball0 - offset
-    grasp_goal = jnp.where(t < c.t_descend, above, at_ball)
+
+    # Phase transitions, from the observed wrist joints (then this step acts in the new phase).
+    phase, k = ps["phase"], ps["k"]
+    reached = lambda goal: jnp.all(jnp.abs(joints[:3] - goal) < c.reach_tol)
+    advance = jnp.select(
+        [phase == APPROACH, phase == DESCEND, phase == CLOSE, phase == LIFT],
+        [reached(above) & (jnp.abs(joints[5] - yaw) < c.yaw_tol), reached(at_ball),
+         k >= c.close_steps + c.settle_steps, cmd[2] >= c.lift_height - 1e-6], False)
+    phase = jnp.where(advance, phase + 1, phase)
+    k = jnp.where(advance, 0, k)
+
+    # Wrist position target per phase.
+    grasp_goal = jnp.where(phase == APPROACH, above, at_ball)
     to_grasp = cmd[:3] + jnp.clip(grasp_goal - cmd[:3], -c.approach_speed, c.approach_speed)
     lift = cmd[:3].at[2].set(jnp.minimum(cmd[2] + c.lift_speed, c.lift_height))
     carry = palm + jnp.clip(target + (palm - ball) - palm, -c.carry_speed, c.carry_speed)
-    pos = jnp.where(t < c.t_lift, to_grasp, jnp.where(t < c.t_carry, lift, carry))
+    pos = jnp.where(phase <= CLOSE, to_grasp, jnp.where(phase == LIFT, lift, carry))
 
-    # Fingers: open until the close phase, then ramp to the grasp pose.
-    frac = jnp.clip((t - c.t_close + 1) / c.close_steps, 0.0, 1.0)
+    # Fingers: open until the close phase, then ramp to the grasp pose (and keep it).
+    frac = jnp.where(phase < CLOSE, 0.0,
+                     jnp.where(phase == CLOSE, jnp.clip((k + 1) / c.close_steps, 0.0, 1.0), 1.0))
     open_ = jnp.asarray(relocate.FINGERS_OPEN)
     fingers = open_ + (jnp.asarray(GRASP_POSE) - open_) * frac
 
     action = jnp.concatenate([pos, jnp.zeros(2), yaw[None], fingers])
     action = jnp.clip(action, self.env.action_low, self.env.action_high)
-    ps = dict(t=t + 1, ball0=ball0, cmd=action, yaw=yaw, mode=mode)
+    ps = dict(t=ps["t"] + 1, phase=phase, k=k + 1, ball0=ball0, cmd=action, yaw=yaw, mode=mode)
     return ps, action
 
 

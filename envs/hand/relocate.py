@@ -50,7 +50,7 @@ def load_model(objects_xml: str) -> mujoco.MjModel:
 
 @dataclasses.dataclass(frozen=True)
 class RelocateConfig:
-  episode_length: int = 200        # control steps (10 s at 20 Hz): the expert needs ~130
+  episode_length: int = 200        # control steps (10 s at 20 Hz): the expert needs 65-125
   n_substeps: int = 10             # 5 ms MuJoCo steps per control step (20 Hz control)
   ball_radius: float = 0.035       # m, Adroit relocate's ball size
   ball_mass: float = 0.1           # kg

@@ -125,9 +125,14 @@ def test_expert_grips_lifts_and_relocates_the_ball(env, expert_rollout):
   assert np.mean(r["success"]) >= 7 / 8  # measured 64/64 on other seeds (envs/hand/expert.py)
   z = r["trajectory"]["obs"]["object_pos"][..., 2]  # [T, N]
   assert np.all(z.max(0) > env.config.target_z[0] - env.config.success_radius)
-  # The ball leaves the table only once the fingers have closed (it is carried, not thrown).
-  close = expert_lib.RelocateExpertConfig().t_close
-  assert np.all(z[:close] < env.config.ball_radius + 0.005)
+  # The ball leaves the table only once the fingers have closed (it is carried, not thrown):
+  # until the first finger command that is not the open hand, it lies on the table.
+  fingers = r["trajectory"]["action"][..., 6:]  # [T, N, 16]
+  closing = np.abs(fingers - relocate.FINGERS_OPEN).max(-1) > 1e-3
+  assert np.all(closing.any(0))
+  for i, t_close in enumerate(np.argmax(closing, 0)):
+    assert t_close >= 5 and np.all(z[:t_close, i] < env.config.ball_radius + 0.005)
+    assert z[t_close:, i].max() > env.config.ball_radius + 0.05
 
 
 def test_long_rollout_stays_finite_and_ball_above_table(env, expert_rollout):
