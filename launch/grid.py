@@ -30,7 +30,8 @@ Each run is one task: `python -m dpjax.train --flagfile=BASE [flags] [axis value
 subprocesses whose output is appended to GRID_DIR/logs/NAME.log (a header line per attempt).
 Both executors run exactly that task (`python -m launch.grid run-task GRID_DIR INDEX`): the local
 one as N processes at a time (`--parallel`, GPUs assigned round-robin from `--devices` through
-CUDA_VISIBLE_DEVICES), the SLURM one as one `sbatch --array` job over the runs still to do.
+CUDA_VISIBLE_DEVICES; every setting's first seed first, so later seeds hit the compilation
+cache), the SLURM one as one `sbatch --array` job over the runs still to do.
 
 Status of a run, from its directory (nothing else needs to survive a crash):
   finished  eval.json exists (for the final checkpoint) and the last checkpoint's step == num_steps
@@ -1000,6 +1001,20 @@ def _todo(rows: list[dict]) -> list[str]:
   return [r["name"] for r in rows if r["status"] not in ("finished", "running", "queued")]
 
 
+def compile_order(todo: list[dict]) -> list[dict]:
+  """The runs with every setting's first seed first, then the second seeds, and so on.
+
+  Runs that differ only in the seed compile the same programs, so once the first of them has
+  compiled, the others load them from the grid's persistent compilation cache; started side by
+  side, they would all compile at once. (In the H100 grid of 2026-12-14 about 120 s of a 320 s run
+  went to compiling, with six runs compiling together.)"""
+  rank, seen = {}, {}
+  for r in todo:
+    key = json.dumps({k: v for k, v in r["overrides"].items() if k != "seed"}, sort_keys=True)
+    rank[r["name"]] = seen[key] = seen.get(key, -1) + 1
+  return sorted(todo, key=lambda r: rank[r["name"]])  # stable: spec order within a rank
+
+
 def run_local(grid_dir: str, manifest: dict, todo: list[dict], parallel: int,
               devices: list[str], log=print) -> int:
   """Run the tasks as `parallel` processes at a time; Ctrl-C/SIGTERM stops them cleanly."""
@@ -1223,7 +1238,7 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
     if dry_run:
       return 0
     parallel = parallel or (len(devices) if devices else 1)
-    return run_local(grid_dir, manifest, todo, parallel, devices or [], log)
+    return run_local(grid_dir, manifest, compile_order(todo), parallel, devices or [], log)
 
 
 @contextlib.contextmanager

@@ -130,6 +130,16 @@ def test_coupled_axes_vary_together_and_the_cli_syntax_matches(tmp_path):
     grid.expand(_tiny(tmp_path, axes={"seed": [0, 0]}))
 
 
+def test_local_order_puts_each_settings_first_seed_first():
+  runs = [{"name": f"lr={lr},seed={s}", "overrides": {"lr": lr, "seed": s}}
+          for lr in (1, 2) for s in (0, 1, 2)]
+  order = [r["name"] for r in grid.compile_order(runs)]
+  assert order == ["lr=1,seed=0", "lr=2,seed=0", "lr=1,seed=1", "lr=2,seed=1",
+                   "lr=1,seed=2", "lr=2,seed=2"]
+  no_seed = [{"name": str(i), "overrides": {"lr": i}} for i in range(3)]
+  assert grid.compile_order(no_seed) == no_seed
+
+
 def test_unknown_flags_are_named_with_close_matches(tmp_path):
   with pytest.raises(grid.GridError, match=r"unknown flag 'n_ob'.*did you mean n_obs"):
     grid.expand(_tiny(tmp_path, axes={"n_ob": [1, 2]}))
