@@ -130,9 +130,20 @@ def test_expert_grips_lifts_and_relocates_the_ball(env, expert_rollout):
   fingers = r["trajectory"]["action"][..., 6:]  # [T, N, 16]
   closing = np.abs(fingers - relocate.FINGERS_OPEN).max(-1) > 1e-3
   assert np.all(closing.any(0))
+  # The fingers start closing when the observed wrist has reached the grasp pose (the expert's
+  # phases follow the state, not a clock): grasp point = initial ball centre.
+  ex, _ = expert_rollout
+  tol = ex.config.reach_tol
+  yaw = np.asarray(r["final_policy_state"]["yaw"])
+  ball0 = r["trajectory"]["obs"]["object_pos"][0]
+  wrist = r["trajectory"]["obs"]["joint_pos"][..., :3]
   for i, t_close in enumerate(np.argmax(closing, 0)):
     assert t_close >= 5 and np.all(z[:t_close, i] < env.config.ball_radius + 0.005)
     assert z[t_close:, i].max() > env.config.ball_radius + 0.05
+    c, s_ = np.cos(yaw[i]), np.sin(yaw[i])
+    offset = np.array([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]) @ expert_lib.GRASP_OFFSET
+    np.testing.assert_array_less(np.abs(wrist[t_close, i] - (ball0[i] - offset)), tol)
+    assert np.abs(wrist[t_close - 3, i] - (ball0[i] - offset)).max() > tol / 2  # still moving
 
 
 def test_long_rollout_stays_finite_and_ball_above_table(env, expert_rollout):
