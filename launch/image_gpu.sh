@@ -15,12 +15,10 @@ out=${OUT:-$root}
 py=${PYTHON:-python}
 secs=${SECONDS_EACH:-120}
 flags=${FLAGS:-experiments/pusht_image}.flags
-demos=${DEMOS:-200}
 pre=${PRETRAINED:+--pretrained_encoder=$PRETRAINED}
 export PYTHONUNBUFFERED=1
 mkdir -p "$root" "$out"
-[ -f "$root/demos/meta.json" ] || $py -m dpjax.collect --env=pusht --episodes="$demos" --batch="$demos" \
-  --seed=0 --out="$root/demos" 2>&1 | grep -v -i warp | tail -1
+DEMOS=${DEMOS:-200} OUT=$out bash "$(dirname "$0")/task_gpu.sh" pusht "$root" collect | tail -1
 for run in trained frozen; do
   extra=""
   [ $run = frozen ] && extra=--freeze_encoder

@@ -117,7 +117,6 @@ def test_reloaded_checkpoint_reproduces_the_training_evaluation(trained):
   assert res["final_policy_state"].images["image"].shape == (cfg.eval_episodes, 2, 48, 48, 3)
 
 
-
 def test_sweep_of_an_image_checkpoint_reproduces_its_evaluation(trained, tmp_path):
   """dpjax.sweep builds the image env an image policy needs; its point at the checkpoint's own
   settings, seed and episodes is the trainer's final evaluation."""
@@ -130,6 +129,7 @@ def test_sweep_of_an_image_checkpoint_reproduces_its_evaluation(trained, tmp_pat
   assert (point["sampler"], point["num_inference_steps"]) == (cfg.sampler, cfg.num_inference_steps)
   for k in ("mean_score", "smoothness", "mean_max_coverage"):
     assert point["summary"][k] == pytest.approx(metrics[f"eval_{k}"], rel=1e-5, abs=1e-6), k
+
 
 def test_frozen_encoder_stays_fixed_while_the_denoiser_trains(demos, tmp_path):
   import jax
