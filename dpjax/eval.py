@@ -78,7 +78,8 @@ def make_env(env, policy):
 class Evaluator:
   """A compiled batched evaluation of one policy in one env; `run(params)` -> summary dict."""
 
-  def __init__(self, env, policy, n_episodes: int, n_steps: int | None = None, seed: int = 0):
+  def __init__(self, env, policy, n_episodes: int, n_steps: int | None = None, seed: int = 0,
+               keep_states: int = 0):
     import jax
     from dpjax import rollout as rollout_lib
     self.env = make_env(env, policy)
@@ -87,7 +88,8 @@ class Evaluator:
     self.n_steps = int(n_steps or self.env.episode_length)
     self.rng = jax.random.PRNGKey(seed)
     self._fn = jax.jit(lambda params, rng: rollout_lib.rollout(
-        self.env, policy, params, rng, self.n_episodes, self.n_steps))
+        self.env, policy, params, rng, self.n_episodes, self.n_steps,
+        keep_states=min(int(keep_states), self.n_episodes)))
     self._compiled = None
     self.compile_s = None
 
@@ -116,25 +118,21 @@ class Evaluator:
     return summary
 
 
-def rollout_strip(env, policy, params, seed: int, n_episodes: int, n_frames: int = 8,
-                  n_steps: int | None = None):
-  """An image [n_episodes rows x n_frames] of evenly spaced frames of a few rollouts."""
+def rollout_strip(env, states, lengths, n_frames: int = 8):
+  """An image [episodes rows x n_frames] of evenly spaced frames of evaluated episodes, rendered
+  from their state vectors: ``states`` [T, N, S] (a rollout's 'kept_states'), ``lengths`` [N]."""
   import jax
   import jax.numpy as jnp
   import numpy as np
-  from dpjax import media, rollout as rollout_lib
-  n_steps = int(n_steps or env.episode_length)
-  res = jax.jit(lambda p, r: rollout_lib.rollout(env, policy, p, r, n_episodes, n_steps,
-                                                 record=True))(params, jax.random.PRNGKey(seed))
-  states = res["trajectory"]["state"]          # [T, N, S]
-  lengths = np.asarray(res["length"])
-  rows = []
-  for ep in range(n_episodes):
-    idx = np.linspace(0, max(int(lengths[ep]) - 1, 0), n_frames).astype(int)
-    vecs = jnp.asarray(np.asarray(states)[idx, ep])
-    imgs = jax.vmap(lambda v: env.render(env.reset_to_state(v)))(vecs)
-    rows.append(np.asarray(imgs))
-  return media.tile(np.stack(rows))
+  from dpjax import media
+  states, lengths = np.asarray(states), np.asarray(lengths)
+  n_episodes = states.shape[1]
+  vecs = np.stack([states[np.linspace(0, max(int(lengths[ep]) - 1, 0), n_frames).astype(int), ep]
+                   for ep in range(n_episodes)])                     # [N, F, S]
+  # One compiled render of every frame (op-by-op vmap compiles each primitive on its own).
+  render = jax.jit(jax.vmap(lambda v: env.render(env.reset_to_state(v))))
+  imgs = np.asarray(render(jnp.asarray(vecs.reshape((-1,) + vecs.shape[2:]))))
+  return media.tile(imgs.reshape((n_episodes, n_frames) + imgs.shape[1:]))
 
 
 def main(argv):
@@ -166,8 +164,12 @@ def main(argv):
   out = FLAGS.out or os.path.join(checkpoint.resolve_dir(FLAGS.checkpoint), "..", "eval")
   out = os.path.abspath(out)
   os.makedirs(out, exist_ok=True)
-  ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed)
+  # The strip shows the first evaluated episodes: the evaluation keeps their state vectors, so
+  # no second rollout program is compiled for it.
+  strip = FLAGS.strip_episodes if hasattr(env, "render") and hasattr(env, "state_vector") else 0
+  ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed, keep_states=strip)
   result, elapsed = ev.run_full(params)
+  kept = result.pop("kept_states", None)
   from dpjax import latency, rollout as rollout_lib
   summary = rollout_lib.summarize(result)
   summary.update(latency.chunk_latency(policy, params, FLAGS.latency_iters))
@@ -183,8 +185,8 @@ def main(argv):
     summary.update(modes)
   with open(os.path.join(out, "eval.json"), "w") as f:
     json.dump({"summary": summary, "episodes": per_episode}, f)
-  if FLAGS.strip_episodes and hasattr(env, "render"):
-    img = rollout_strip(env, policy, params, FLAGS.seed, FLAGS.strip_episodes, n_steps=FLAGS.steps or None)
+  if kept is not None:
+    img = rollout_strip(env, kept, result["length"][:kept.shape[1]])
     media.write_png(os.path.join(out, "rollouts.png"), img)
   print(format_table([summary]))
   for k in ("mode_shares", "mode_shares_p2"):

@@ -28,7 +28,7 @@ def reset_batch(env, rng, n_episodes: int, init_states=None):
 
 
 def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = None,
-            record: bool = False, init_states=None) -> dict[str, Any]:
+            record: bool = False, init_states=None, keep_states: int = 0) -> dict[str, Any]:
   """Run `n_episodes` episodes of at most `n_steps` control steps (default: env.episode_length).
 
   Returns per-episode metrics (arrays of shape [n_episodes]):
@@ -42,7 +42,10 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
   'alive': [T, N], 'success': [T, N] (the action of frame t reached success),
   'state': [T, N, ...] (env.state_vector of each frame, where the env has it)}
   where frame t holds the observation the policy saw and the action it took at step t.
-  Call it under `jax.jit` (static: env, policy, n_episodes, n_steps, record).
+  keep_states=k > 0 (without record) adds 'kept_states' [T, k, ...]: the state vectors of the
+  first k episodes' frames, e.g. to render a strip of evaluated episodes without a second,
+  recording rollout program.
+  Call it under `jax.jit` (static: env, policy, n_episodes, n_steps, record, keep_states).
   """
   n_steps = int(n_steps or env.episode_length)
   key_reset, key_policy = jax.random.split(rng)
@@ -95,6 +98,9 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
                    success=alive & (stepped.metrics["success"] > 0))
       if hasattr(env, "state_vector"):
         frame["state"] = jax.vmap(env.state_vector)(c["env"])
+    elif keep_states:
+      first = jax.tree.map(lambda x: x[:keep_states], c["env"])
+      frame = dict(kept_states=jax.vmap(env.state_vector)(first))
     return out, frame
 
   final, frames = jax.lax.scan(body, carry0, jnp.arange(n_steps))
@@ -107,6 +113,8 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
   if record:
     result["trajectory"] = frames
     result["final_policy_state"] = final["policy"]
+  elif keep_states:
+    result["kept_states"] = frames["kept_states"]
   return result
 
 

@@ -22,7 +22,11 @@ export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 export STEPS=${STEPS:-4000} TIME_LIMIT=${TIME_LIMIT:-170} DEMOS=${DEMOS:-200} EPISODES=${EPISODES:-500}
 export BC_FLAGS="--num_steps=${BC_STEPS:-2500}"
 stage() {  # task stage: one launch/task_gpu.sh stage, its log in OUT/task/stage.log
-  OUT="$out/$1" bash launch/task_gpu.sh "$1" "runs/$1" "$2" > "$out/$1/$2.log" 2>&1
+  # hand_reorient's MPC demos end at success (~14 steps on average, 16 of 16 measured): a cap of
+  # 80 control steps instead of 200 saves 60% of its collection.
+  local cf=""
+  [ "$1" = hand_reorient ] && cf=${REORIENT_COLLECT_FLAGS:---steps=80}
+  COLLECT_FLAGS=$cf OUT="$out/$1" bash launch/task_gpu.sh "$1" "runs/$1" "$2" > "$out/$1/$2.log" 2>&1
   echo "$1 $2: exit $? ($(date -u +%H:%M:%S))"
 }
 task() {

@@ -9,6 +9,8 @@
 #   FLAGS       flagfile stem: FLAGS.flags (diffusion) and FLAGS_bc.flags (default
 #               experiments/${ENV}_state)
 #   DEMOS       expert episodes to keep (200); collected in one batch of that size
+#   COLLECT_FLAGS extra dpjax.collect flags, e.g. --steps=80 (a step cap: the hand_reorient MPC
+#               simulates 512 candidate steps per control step, and its demos end at success)
 #   TIME_LIMIT  seconds per training run (300): it stops there with a checkpoint
 #   STEPS       --num_steps (default: the flagfile's); the cosine schedule ends there, so set it
 #               to what TIME_LIMIT allows for a finished schedule
@@ -33,7 +35,7 @@ for stage in $stages; do
         --json="$out/env.json" 2>&1 | grep '^|' | tee "$out/env.md" ;;
     collect)
       [ -f "$root/demos/meta.json" ] || $py -m dpjax.collect --env="$env_name" \
-        --episodes="${DEMOS:-200}" --batch="${DEMOS:-200}" --seed=0 --out="$root/demos" 2>&1 \
+        --episodes="${DEMOS:-200}" --batch="${DEMOS:-200}" --seed=0 --out="$root/demos" ${COLLECT_FLAGS:-} 2>&1 \
         | grep -v warp | tee "$out/collect.log"
       cp "$root/demos/meta.json" "$out/demos_meta.json" ;;
     dp|bc)

@@ -2,7 +2,9 @@
 from __future__ import annotations
 
 import os
+import shutil
 import sys
+import tempfile
 
 import numpy as np
 import pytest
@@ -15,6 +17,18 @@ import pytest
 _XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _XLA_ONE_THREAD).strip()
+
+# One persistent XLA compilation cache per test run, shared by both workers and by the
+# subprocesses tests start (they inherit the environment). Many tests compile the same program
+# again (a resumed run and its uninterrupted twin, one config trained from three dataset formats,
+# the eval CLI and the in-process Evaluator): on 2 CPU cores compiling dominates, and a second
+# compile of identical HLO loads from the cache. The directory is fresh for each run (keyed by
+# xdist's run id, else the process id) and removed at the end, so no run depends on another.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+  _run_id = os.environ.get("PYTEST_XDIST_TESTRUNUID") or str(os.getpid())
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = os.path.join(
+      tempfile.gettempdir(), f"dpjax_tests_jax_cache_{_run_id}")
+  os.environ["DPJAX_TESTS_OWN_JAX_CACHE"] = "1"
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 if ROOT not in sys.path:
@@ -73,3 +87,9 @@ _SLOW_FIRST = ("test_grid.py", "test_env_registry.py", "test_train.py", "test_pu
 def pytest_collection_modifyitems(config, items):
   rank = {name: i for i, name in enumerate(_SLOW_FIRST)}
   items.sort(key=lambda item: rank.get(os.path.basename(str(item.fspath)), len(rank)))
+
+
+def pytest_sessionfinish(session, exitstatus):
+  # The controller (or a run without xdist) removes the cache it created; workers leave it.
+  if os.environ.get("DPJAX_TESTS_OWN_JAX_CACHE") and not os.environ.get("PYTEST_XDIST_WORKER"):
+    shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)

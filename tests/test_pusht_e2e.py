@@ -52,7 +52,9 @@ def test_collect_train_eval_beats_untrained(tmp_path):
 
   policy, _, meta = policy_lib.load(cfg.workdir)
   untrained_params = policy.init_params(jax.random.PRNGKey(0), meta["obs_dim"])
-  ev = eval_lib.Evaluator("pusht", policy, 32, seed=100_000)  # the CLI's default eval seed
+  # The CLI's default eval seed, and its program (it keeps the strip episodes' states), so the
+  # test run's compilation cache serves this compile.
+  ev = eval_lib.Evaluator("pusht", policy, 32, seed=100_000, keep_states=2)
   untrained = ev.run(untrained_params)["mean_max_coverage"]
   # Measured: ~0.24 trained vs ~0.10 untrained mean max coverage over the same 32 reset states.
   assert np.isfinite(trained) and trained > untrained + 0.07, (trained, untrained)

@@ -106,6 +106,23 @@ def test_recorded_trajectory_is_what_the_policy_saw_and_did():
   assert np.flatnonzero(traj["success"][:, 0])[0] == 2
 
 
+def test_kept_states_are_the_first_episodes_recorded_states():
+  """keep_states=k (what the eval CLI renders its strip from) returns the recorded state vectors
+  of the first k episodes and leaves every per-episode metric as without it."""
+  from dpjax import rollout
+  table = np.stack([np.arange(1.0, 21.0), -np.ones(20), np.full(20, 0.5)])
+  run = lambda **kw: jax.jit(lambda: rollout.rollout(
+      LineEnv(), TablePolicy(table), None, jax.random.PRNGKey(0), 3, n_steps=15, **kw))()
+  kept, rec, plain = run(keep_states=2), run(record=True), run()
+  assert kept["kept_states"].shape == (15, 2, 1) and "trajectory" not in kept
+  np.testing.assert_array_equal(kept["kept_states"], rec["trajectory"]["state"][:, :2])
+  x_before = np.concatenate([[0.0], np.cumsum(-np.ones(14))])
+  x_before[T_CAP:] = x_before[T_CAP]
+  np.testing.assert_allclose(kept["kept_states"][:, 1, 0], x_before)
+  for k, v in plain.items():
+    np.testing.assert_array_equal(kept[k], v)
+
+
 def test_chunk_policy_executes_receding_horizon_from_the_current_observation():
   """Chunks start at index n_obs - 1 and are replanned every n_action steps (the reference rule)."""
   from dpjax.data.normalize import Normalizer

@@ -1,9 +1,11 @@
 """The arm robot (envs/arm/robot.py) against independent references.
 
-MJX on CPU compiles slowly and, for this 15-DOF contact model, steps slowly (~60 ms per env
+MJX on CPU compiles slowly and, for this 15-DOF contact model, steps slowly (~1 s per control
 step on the shared 2-core CPU, vmap does not amortise it), so: kinematics-only checks (FK, IK)
-run batched at B = 16; dynamics (grasp/lift/drop, random rollout) go through ONE compiled control
-step at batch BD = 2, shared by the tests of the module.
+run batched at B = 16; dynamics (grasp/lift/drop, random rollout) go through the arm_pick_place
+env's control step (Robot.control_step plus the task's metrics), compiled exactly as the env's
+own tests compile it (jit(vmap(.)) at batch BD = 2, default config), so the test run's
+compilation cache (tests/conftest.py) hands the compiled program on.
 """
 from __future__ import annotations
 
@@ -12,6 +14,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+import envs
+from envs.arm import common
 from envs.arm import robot as robot_lib
 
 B = 16
@@ -42,18 +46,22 @@ def _dh_tcp(q):
 
 
 @pytest.fixture(scope="module")
-def rob():
-  return robot_lib.Robot(objects_xml=robot_lib.cube_xml(pos=(0.5, 0.55, None)))
+def env():
+  return envs.make("arm_pick_place")
 
 
 @pytest.fixture(scope="module")
-def fns(rob):
+def rob(env):
+  return env.robot
+
+
+@pytest.fixture(scope="module")
+def fns(env, rob):
   return dict(
-      step=jax.jit(jax.vmap(rob.control_step)),
+      step=jax.jit(jax.vmap(env.step)),
+      rts=jax.jit(jax.vmap(env.reset_to_state)),
       ik=jax.jit(jax.vmap(rob.ik)),
       fk=jax.jit(jax.vmap(rob.forward_kinematics)),
-      fk_d=jax.jit(jax.vmap(rob.forward_kinematics)),
-      reset_d=jax.jit(jax.vmap(lambda oq: rob.reset(object_qpos=oq))),
       self_contacts=jax.jit(jax.vmap(rob.robot_self_contacts)))
 
 
@@ -65,13 +73,20 @@ def _kin_data(rob, qs):
   return d.replace(qpos=d.qpos.at[:, :7].set(qs), ctrl=d.ctrl.at[:, :7].set(qs))
 
 
-def _rollout(fns, d, targets, grips):
-  """Run control steps; targets [T, B, 3], grips [T, B]; returns the final data."""
-  yaw = jnp.zeros(BD)
-  for t in range(len(targets)):
-    d = fns["step"](d, jnp.asarray(targets[t], jnp.float32), jnp.asarray(grips[t], jnp.float32),
-                    yaw)
-  return d
+def _reset(env, fns, cube_qpos):
+  """Batched env state at rest with the cube at ``cube_qpos`` [BD, 7], the gripper open and the
+  pad far from the cube."""
+  vecs = np.stack([env.make_state_vector(c, grip=0.0, pad_xy=(0.3, -0.25)) for c in cube_qpos])
+  return fns["rts"](jnp.asarray(vecs))
+
+
+def _rollout(fns, s, targets, grips, yaw=None):
+  """Control steps of the env: TCP targets [T, BD, 3], gripper commands [T, BD], yaw [BD]."""
+  yaw = np.zeros(BD) if yaw is None else yaw
+  for target, grip in zip(targets, grips):
+    a = np.concatenate([target, yaw[:, None], np.asarray(grip)[:, None]], -1)
+    s = fns["step"](s, jnp.asarray(a, jnp.float32))
+  return s
 
 
 def test_fk_matches_dh(rob, fns):
@@ -107,41 +122,45 @@ def test_ik_reaches_workspace_and_respects_limits(rob, fns):
   assert np.isfinite(q).all()
 
 
-def test_grasp_lift_and_drop(rob, fns):
+def test_grasp_lift_and_drop(env, fns):
   rng = np.random.default_rng(1)
   xy = rng.uniform([0.4, -0.15], [0.6, 0.15], size=(BD, 2)).astype(np.float32)
-  cube = np.concatenate([xy, np.full((BD, 1), CUBE_HALF), np.tile([[1, 0, 0, 0]], (BD, 1))], -1)
-  d = fns["reset_d"](jnp.asarray(cube, jnp.float32))
+  s = _reset(env, fns, [np.asarray(common.cube_qpos(p, 0.0, CUBE_HALF)) for p in xy])
   at = lambda z: np.concatenate([xy, np.full((BD, 1), z)], -1)
   plan = ([(at(0.12), 0.0)] * 5 + [(at(CUBE_HALF), 0.0)] * 3 + [(at(CUBE_HALF), 1.0)] * 2
           + [(at(CUBE_HALF + 0.10), 1.0)] * 3)
-  d = _rollout(fns, d, [p for p, _ in plan], [np.full(BD, g) for _, g in plan])
+  s = _rollout(fns, s, [p for p, _ in plan], [np.full(BD, g) for _, g in plan])
+  d = s.pipeline_state
   cube_pos = np.asarray(d.qpos[:, 9:12])
-  tcp, _ = fns["fk_d"](d)
+  tcp, _ = fns["fk"](d)
   tcp = np.asarray(tcp)
   # Lifted 10 cm with the hand (a little slip allowed) and still between the fingers.
   assert np.all(cube_pos[:, 2] > CUBE_HALF + 0.08), cube_pos[:, 2]
   assert np.all(np.linalg.norm(cube_pos - tcp, axis=-1) < 0.015)
   fingers = np.asarray(d.qpos[:, 7:9])
   assert np.all(np.abs(fingers - CUBE_HALF) < 0.005), fingers  # pads pressed on the cube faces
+  np.testing.assert_array_equal(np.asarray(s.metrics["grasped"]), 1)
   # Opening drops it back onto the table.
   drop = [(at(CUBE_HALF + 0.10), 0.0)] * 3
-  d = _rollout(fns, d, [p for p, _ in drop], [np.full(BD, g) for _, g in drop])
-  cube_pos = np.asarray(d.qpos[:, 9:12])
+  s = _rollout(fns, s, [p for p, _ in drop], [np.full(BD, g) for _, g in drop])
+  cube_pos = np.asarray(s.pipeline_state.qpos[:, 9:12])
   assert np.all(cube_pos[:, 2] < CUBE_HALF + 0.01), cube_pos[:, 2]
+  np.testing.assert_array_equal(np.asarray(s.metrics["grasped"]), 0)
 
 
-def test_random_rollout_finite_no_self_contact(rob, fns):
+def test_random_rollout_finite_no_self_contact(env, rob, fns):
+  """Random actions over the whole action box (TCP targets at its corners included, any yaw and
+  gripper command): no self-contact, finite states, joints within their limits."""
   rng = np.random.default_rng(2)
-  d = fns["reset_d"](jnp.tile(PARK, (BD, 1)))
+  s = _reset(env, fns, np.tile(PARK, (BD, 1)))
   n = 6
-  targets = rng.uniform([0.2, -0.5, -0.05], [0.8, 0.5, 0.6], size=(n, BD, 3))
-  grips = rng.uniform(0, 1, size=(n, BD))
-  yaw = jnp.asarray(rng.uniform(-1.5, 1.5, size=(BD,)), jnp.float32)
-  for t in range(n):
-    d = fns["step"](d, jnp.asarray(targets[t], jnp.float32), jnp.asarray(grips[t], jnp.float32),
-                    yaw)
-    assert int(jnp.sum(fns["self_contacts"](d))) == 0
+  lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
+  acts = rng.uniform(lo, hi, size=(n, BD, len(lo)))
+  acts[:2, :, :3] = np.stack([lo[:3], hi[:3]])[:, None]  # two corners of the reachable box
+  for a in acts:
+    s = fns["step"](s, jnp.asarray(a, jnp.float32))
+    assert int(jnp.sum(fns["self_contacts"](s.pipeline_state))) == 0
+  d = s.pipeline_state
   assert np.isfinite(np.asarray(d.qpos)).all() and np.isfinite(np.asarray(d.qvel)).all()
   q = np.asarray(d.qpos[:, :7])
   assert np.all(q >= robot_lib.ARM_LOWER - 0.02) and np.all(q <= robot_lib.ARM_UPPER + 0.02)

@@ -65,28 +65,20 @@ SMOKE_STEPS = 3
 
 @pytest.mark.parametrize("name", envs.registered())
 def test_smoke_batched_episode(name):
-  """jit + vmap reset/step over a batch of 2 for a whole (shortened) episode: shapes,
-  finiteness, done. Episodes are cut to SMOKE_STEPS: MJX envs cost ~1 s per step on 2 CPU cores."""
-  env = envs.make(name, episode_length=min(envs.default_config(name).episode_length, SMOKE_STEPS))
+  """jit + vmap reset and step over a batch of 2 with the env's default config: shapes,
+  finiteness, and done at the step cap. MJX envs cost ~1 s per step and ~20 s per compile on 2
+  CPU cores, so SMOKE_STEPS steps run from reset, then the episode's last step from a state
+  whose step counter is one short of the cap. reset and step are compiled the way the env
+  tests compile them (jit(vmap(.)) at batch 2, default config), so the test run's compilation
+  cache (tests/conftest.py) hands the programs on instead of compiling them again."""
+  env = envs.make(name)
   batch, n = 2, env.episode_length
   lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
   assert lo.shape == hi.shape == (env.action_size,)
-  assert env.control_dt > 0 and isinstance(env.score_metric, str)
+  assert env.control_dt > 0 and isinstance(env.score_metric, str) and n > SMOKE_STEPS
+  reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
 
-  @jax.jit
-  def run(key):
-    s0 = jax.vmap(env.reset)(jax.random.split(key, batch))
-
-    def body(s, k):
-      a = jax.random.uniform(k, (batch, env.action_size), minval=lo, maxval=hi)
-      s = jax.vmap(env.step)(s, a)
-      return s, (s.done, s.reward, s.metrics[env.score_metric])
-
-    s, (done, reward, score) = jax.lax.scan(body, s0, jax.random.split(key, n))
-    return s0, s, done, reward, score
-
-  s0, s, done, reward, score = run(jax.random.PRNGKey(0))
-  for st in (s0, s):
+  def check(st):
     assert set(st.obs) == set(env.observation_shapes)
     for k, shape in env.observation_shapes.items():
       assert st.obs[k].shape == (batch,) + tuple(shape), k
@@ -95,13 +87,24 @@ def test_smoke_batched_episode(name):
     for v in st.metrics.values():
       assert v.shape == (batch,) and np.all(np.isfinite(v))
     assert np.all(np.isfinite(np.asarray(jax.vmap(env.state_vector)(st))))
+
+  key_reset, key_act = jax.random.split(jax.random.PRNGKey(0))
+  s = s0 = reset(jax.random.split(key_reset, batch))
+  check(s0)
   assert not np.any(s0.done)
-  done = np.asarray(done)
   early = getattr(env.config, "terminate_on_success", False) or getattr(env, "terminates_early", False)
-  assert not np.any(done[: n - 1]) or early
-  assert np.all(np.diff(done.astype(np.int32), axis=0) >= 0)  # once done, done for good
-  assert np.all(done[n - 1])
-  np.testing.assert_array_equal(np.asarray(s.info["step"]), n)
-  np.testing.assert_array_equal(np.asarray(reward[-1]), np.asarray(s.reward))
+  for k in jax.random.split(key_act, SMOKE_STEPS):
+    a = jax.random.uniform(k, (batch, env.action_size), minval=lo, maxval=hi)
+    s = step(s, a)
+    check(s)
+    assert not np.any(s.done) or early
+  np.testing.assert_array_equal(np.asarray(s.info["step"]), SMOKE_STEPS)
+  # The step cap: the step from counter n - 1 ends the episode, and it stays ended.
+  s = s.replace(info=dict(s.info, step=jnp.full((batch,), n - 1, jnp.int32)))
+  for t in (n, n + 1):
+    s = step(s, a)
+    check(s)
+    assert np.all(np.asarray(s.done)), t
+    np.testing.assert_array_equal(np.asarray(s.info["step"]), t)
   img = jax.jit(env.render)(jax.tree.map(lambda x: x[0], s))
   assert img.dtype == jnp.uint8 and img.ndim == 3 and img.shape[-1] == 3
