@@ -744,12 +744,29 @@ def _sacct_states(manifest: dict) -> dict[str, str]:
   return out
 
 
+def rerooted(run: dict, recorded_grid_dir: str | None, grid_dir: str) -> dict:
+  """`run` with its paths moved from the grid directory its manifest was written in to
+  `grid_dir`, for the paths that are not there any more: a grid copied off the machine that ran
+  it (a cluster, a GPU box) still shows its status. dpjax.report reads moved grids the same way."""
+  if not recorded_grid_dir or os.path.realpath(recorded_grid_dir) == os.path.realpath(grid_dir):
+    return run
+  out = dict(run)
+  for key in ("workdir", "eval_dir", "log"):
+    path = run.get(key)
+    if path and os.path.isabs(path) and not os.path.exists(path):
+      rel = os.path.relpath(path, recorded_grid_dir)
+      if not rel.startswith(os.pardir):
+        out[key] = os.path.join(grid_dir, rel)
+  return out
+
+
 def grid_status(grid_dir: str, manifest: dict | None = None) -> list[dict]:
   manifest = manifest or load_manifest(grid_dir)
   slurm = _slurm_tasks(manifest)
   final = _sacct_states(manifest) if manifest.get("slurm_jobs") else {}
   rows = []
   for run in manifest["runs"]:
+    run = rerooted(run, manifest.get("grid_dir"), grid_dir)
     row = run_status(run, slurm)
     state = final.get(run["name"])
     if state and row["status"] not in ("finished", "running", "queued"):

@@ -4,7 +4,7 @@
 # then as long with --freeze_encoder (features of the centre crops computed once and cached), one
 # after the other with nothing else on the GPU, from the same 200 demos; then a 500-episode
 # evaluation of the frozen run. Prints both training speeds (the steps/s of the last log window)
-# and their ratio.
+# and their ratio (steps/s over all logged windows after the first).
 #   bash launch/image_gpu.sh [ROOT]         (ROOT default runs/image_gpu; OUT=dir for the logs)
 # Add PRETRAINED=path/to/resnet18.npz to start both encoders from converted torchvision weights.
 # FLAGS (a flagfile stem), DEMOS and EPISODES resize it, e.g. for a dry run on a CPU:
@@ -26,8 +26,11 @@ for run in trained frozen; do
     --workdir="$root/$run" --time_limit="$secs" --eval_env= --log_every=250 $pre $extra \
     > "$out/${run}_train.log" 2>&1 || { tail -20 "$out/${run}_train.log"; exit 1; }
 done
-rate() {  # steps/s of the last logged window (compilation and caching excluded)
-  grep -o '[0-9.]* steps/s' "$out/$1_train.log" | tail -1 | cut -d' ' -f1
+rate() {  # steps/s over every logged window but the first (which holds the compilation):
+  # total steps / total time, since a single window's rate swings +-30% on a GPU
+  grep -o 'step [0-9]*/[0-9]* loss [0-9.e-]* [0-9.]* steps/s' "$out/$1_train.log" | tr '/' ' ' \
+    | awk 'NR == 1 {prev = $2; next} {s += ($2 - prev) / $6; n += $2 - prev; prev = $2}
+           END {if (s > 0) printf "%.2f", n / s; else print "nan"}'
 }
 t=$(rate trained); f=$(rate frozen)
 echo "| encoder | train steps/s |"

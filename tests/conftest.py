@@ -77,11 +77,14 @@ def random_dataset(tmp_path):
   return write_random(tmp_path / "data")
 
 
-# The slowest files first: `pytest -n 2 --dist loadfile` hands files to the workers in collection
-# order, so a slow file collected last would run alone at the end while the other worker idles.
-_SLOW_FIRST = ("test_grid.py", "test_env_registry.py", "test_train.py", "test_pusht_e2e.py",
-               "test_arm_robot.py", "test_seeds.py", "test_arm_tasks.py", "test_image_policy.py",
-               "test_formats.py", "test_hand.py")
+# The slowest files first (longest first, as measured on 2 cores): `pytest -n 2 --dist loadfile`
+# hands files to the workers in collection order, so a slow file collected last would run alone
+# at the end while the other worker idles. test_env_registry.py also compiles the arm's reset and
+# step first, which the arm test files then load from the run's compilation cache.
+_SLOW_FIRST = ("test_env_registry.py", "test_train.py", "test_arm_robot.py", "test_image_policy.py",
+               "test_hand.py", "test_grid.py", "test_arm_tasks.py", "test_pusht_e2e.py",
+               "test_seeds.py", "test_formats.py", "test_pusht_env.py", "test_pusht_expert.py",
+               "test_sweep_report.py", "test_arm_camera.py")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -93,3 +96,10 @@ def pytest_sessionfinish(session, exitstatus):
   # The controller (or a run without xdist) removes the cache it created; workers leave it.
   if os.environ.get("DPJAX_TESTS_OWN_JAX_CACHE") and not os.environ.get("PYTEST_XDIST_WORKER"):
     shutil.rmtree(os.environ["JAX_COMPILATION_CACHE_DIR"], ignore_errors=True)
+
+
+def pytest_configure(config):
+  # pytest-xdist (3.6+) reorders the files by their number of tests unless told not to, which
+  # would undo _SLOW_FIRST.
+  if hasattr(config.option, "loadscopereorder"):
+    config.option.loadscopereorder = False

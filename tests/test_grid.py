@@ -352,6 +352,15 @@ def test_local_grid_runs_then_skips_reevaluates_and_resumes(tmp_path, jax_cache)
     assert float(row["mean_max_coverage_mean"]) == pytest.approx(np.mean(cov), abs=1e-6)
   assert os.path.getsize(g / "report" / "report.md") > 0
 
+  # 5. A grid copied elsewhere (off the machine that ran it) shows the same status there.
+  before = grid.grid_status(str(g))
+  moved = tmp_path / "copied" / "G"
+  shutil.move(str(g), str(moved))
+  after = grid.grid_status(str(moved))
+  assert [r["status"] for r in after] == ["finished"] * 4
+  assert [dict(r, log=None) for r in after] == [dict(r, log=None) for r in before]
+  assert all(r["log"].startswith(str(moved)) and os.path.exists(r["log"]) for r in after)
+
 
 def test_a_failing_run_is_failed_with_exit_code_and_error(tmp_path):
   # Episodes of 20 frames cannot fill a 32-step window: the trainer refuses the data (a check the
