@@ -249,14 +249,8 @@ def bench_eval(env_name, episodes, dtype, iters, down_dims):
 
 
 def table(rows):
-  keys = []
-  for r in rows:
-    keys += [k for k in r if k not in keys]
-  lines = ["| " + " | ".join(keys) + " |", "|" + "---|" * len(keys)]
-  for r in rows:
-    lines.append("| " + " | ".join(
-        (f"{r[k]:.4g}" if isinstance(r.get(k), float) else str(r.get(k, ""))) for k in keys) + " |")
-  return "\n".join(lines)
+  from dpjax import tables
+  return tables.markdown(rows, fmt=".4g")
 
 
 def main(argv):

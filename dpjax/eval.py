@@ -203,15 +203,8 @@ def format_table(rows: list[dict]) -> str:
           ("smoothness", "smoothness"), ("jerk", "jerk"), ("latency_ms", "chunk ms"),
           ("run_s", "eval s"),
           ("compile_s", "compile s")]
-  cols = [c for c in cols if any(c[0] in r for r in rows)]
-  lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
-  for r in rows:
-    cells = []
-    for k, _ in cols:
-      v = r.get(k, "")
-      cells.append(f"{v:.3f}" if isinstance(v, float) else str(v))
-    lines.append("| " + " | ".join(cells) + " |")
-  return "\n".join(lines)
+  from dpjax import tables
+  return tables.markdown(rows, cols, drop_empty=True)
 
 
 if __name__ == "__main__":

@@ -194,12 +194,8 @@ def format_table(points: list[dict]) -> str:
           ("latency_ms", "chunk ms"), ("run_s", "eval s"), ("compile_s", "compile s")]
   rows = [dict(p["summary"], **{k: p[k] for k in ("sampler", "num_inference_steps", "n_action",
                                                   "latency_ms")}) for p in points]
-  cols = [c for c in cols if any(c[0] in r for r in rows)]
-  lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
-  for r in rows:
-    cells = [f"{r[k]:.3f}" if isinstance(r.get(k), float) else str(r.get(k, "")) for k, _ in cols]
-    lines.append("| " + " | ".join(cells) + " |")
-  return "\n".join(lines)
+  from dpjax import tables
+  return tables.markdown(rows, cols, drop_empty=True)
 
 
 def _ints(values, name):

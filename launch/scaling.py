@@ -35,6 +35,7 @@ import sys
 from absl import app, flags
 
 from dpjax import config as config_lib
+from dpjax import tables
 from dpjax import train  # defines every dpjax.train flag: the model is given as for training
 
 _DEVICES = flags.DEFINE_list("devices", ["1", "2", "4", "8"], "device counts to run")
@@ -102,14 +103,7 @@ def table(rows: list[dict]) -> str:
           ("samples_per_s", "samples/s"), ("efficiency", "scaling efficiency"),
           ("one_device_samples_per_s", "1 device, same global batch: samples/s"),
           ("loss_gap", "loss curve vs 1 device (max rel. diff)"), ("final_loss", "final loss")]
-  lines = ["| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
-  for r in rows:
-    cells = []
-    for k, _ in cols:
-      v = r.get(k, "")
-      cells.append(f"{v:.4g}" if isinstance(v, float) else str(v))
-    lines.append("| " + " | ".join(cells) + " |")
-  return "\n".join(lines)
+  return tables.markdown(rows, cols, fmt=".4g")
 
 
 def scaling(log=print) -> list[dict]:

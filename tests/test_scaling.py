@@ -7,20 +7,10 @@ import subprocess
 import sys
 
 from conftest import ROOT, write_random
+from test_grid import TINY_FLAGS
 
-TINY = """--obs_keys=state
---down_dims=16,32
---kernel_size=3
---n_groups=4
---step_embed_dim=16
---horizon=8
---n_action=4
---n_obs=2
---val_ratio=0
---num_train_timesteps=20
---num_inference_steps=3
---warmup_steps=1
-"""
+# test_grid's 2-level U-Net (~50k parameters); launch.scaling sets batch, steps and checkpoints.
+TINY = TINY_FLAGS
 
 
 def _run(args, **env):
