@@ -78,19 +78,23 @@ def _read_json(path: str):
 
 
 # ============================================================================ grids
-def _resolve(path: str, base: str, recorded_base: str | None = None) -> str:
-  """Manifest paths are absolute, or relative to the grid directory (else to the cwd).
+def reroot(path: str, recorded_base: str | None, base: str) -> str:
+  """An absolute path under the grid directory a manifest was written in (`recorded_base`),
+  re-rooted at `base` when it is not there any more: a grid copied off the machine that ran it
+  (a cluster, a GPU box) still reports and shows its status. Other paths are returned as they
+  are."""
+  if recorded_base and os.path.isabs(path) and not os.path.exists(path):
+    rel = os.path.relpath(path, recorded_base)
+    if not rel.startswith(os.pardir):
+      return os.path.join(base, rel)
+  return path
 
-  An absolute path under the grid directory the manifest was written in (`recorded_base`) is
-  re-rooted at `base` when it is not there any more, so a grid copied off the machine that ran
-  it (a cluster, a GPU box) still reports.
-  """
+
+def _resolve(path: str, base: str, recorded_base: str | None = None) -> str:
+  """Manifest paths are absolute (re-rooted, see `reroot`), or relative to the grid directory
+  (else to the cwd)."""
   if os.path.isabs(path):
-    if recorded_base and not os.path.exists(path):
-      rel = os.path.relpath(path, recorded_base)
-      if not rel.startswith(os.pardir):
-        return os.path.join(base, rel)
-    return path
+    return reroot(path, recorded_base, base)
   cand = os.path.join(base, path)
   if os.path.exists(cand) or not os.path.exists(os.path.abspath(path)):
     return cand  # a missing run is reported where the grid says it should be

@@ -748,16 +748,11 @@ def rerooted(run: dict, recorded_grid_dir: str | None, grid_dir: str) -> dict:
   """`run` with its paths moved from the grid directory its manifest was written in to
   `grid_dir`, for the paths that are not there any more: a grid copied off the machine that ran
   it (a cluster, a GPU box) still shows its status. dpjax.report reads moved grids the same way."""
+  from dpjax.report import reroot
   if not recorded_grid_dir or os.path.realpath(recorded_grid_dir) == os.path.realpath(grid_dir):
     return run
-  out = dict(run)
-  for key in ("workdir", "eval_dir", "log"):
-    path = run.get(key)
-    if path and os.path.isabs(path) and not os.path.exists(path):
-      rel = os.path.relpath(path, recorded_grid_dir)
-      if not rel.startswith(os.pardir):
-        out[key] = os.path.join(grid_dir, rel)
-  return out
+  return dict(run, **{k: reroot(run[k], recorded_grid_dir, grid_dir)
+                      for k in ("workdir", "eval_dir", "log") if run.get(k)})
 
 
 def grid_status(grid_dir: str, manifest: dict | None = None) -> list[dict]:

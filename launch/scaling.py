@@ -65,7 +65,7 @@ def steady_rate(records: list[dict]) -> float:
     steps += n
     secs += n / rec["steps_per_s"]
   if secs <= 0:
-    raise ScalingError("fewer than two logged windows: raise --steps or lower --log_every")
+    raise ScalingError("fewer than two logged windows: raise --scaling_steps or lower --log_every")
   return steps / secs
 
 
