@@ -20,7 +20,9 @@ squared change between consecutive actions: lower is smoother) and latency; ties
 group in table order.
 Plots (matplotlib, extra `dpjax[plots]`): success vs each swept axis among num_inference_steps,
 n_action, n_obs and num_train_timesteps, averaged over the other axes per seed, with error bars
-= std over seeds of those per-seed averages. Sweeps: success and latency vs inference steps, one
+= std over seeds of those per-seed averages; an axis coupled with one its value does not
+determine (beta_schedule cosine and linear both at num_train_timesteps 100) gets one line per
+value of that partner. Sweeps: success and latency vs inference steps, one
 line per sampler and action horizon.
 
 Writes OUT/report.csv, OUT/report.md and OUT/*.png (default OUT: DIR/report); prints the table.
@@ -158,7 +160,8 @@ def load_grid(grid_dir: str) -> dict:
     runs.append(entry)
   group_axes = [a for a in manifest["axes"] if a != "seed"]
   return dict(name=manifest.get("name", os.path.basename(os.path.abspath(grid_dir))),
-              axes=manifest["axes"], group_axes=group_axes, runs=runs)
+              axes=manifest["axes"], group_axes=group_axes, runs=runs,
+              coupled=[list(g) for g in manifest.get("coupled") or []])
 
 
 def _order(axes: dict, axis: str, value) -> tuple:
@@ -189,16 +192,19 @@ def group_rows(grid: dict) -> list[dict]:
   return rows
 
 
-def marginal(grid: dict, axis: str, metric: str = "success_rate") -> list[tuple]:
+def marginal(grid: dict, axis: str, metric: str = "success_rate",
+             where: dict | None = None) -> list[tuple]:
   """[(value, mean, std, n_seeds)] of `metric` vs `axis`, averaged over the other axes.
 
   For each value, each seed's runs (over all settings of the other axes) are averaged first; the
   point is the mean of those per-seed averages and the error bar their sample std (ddof=1). Runs
-  without the seed axis all count as one seed.
+  without the seed axis all count as one seed. `where` ({axis: value}) keeps only matching runs.
   """
   per: dict[str, dict] = {}
   for run in grid["runs"]:
     if run["summary"] is None or run["summary"].get(metric) is None:
+      continue
+    if where and any(str(run["overrides"].get(a)) != str(v) for a, v in where.items()):
       continue
     v = run["overrides"].get(axis)
     cell = per.setdefault(str(v), dict(value=v, seeds={}))
@@ -209,6 +215,40 @@ def marginal(grid: dict, axis: str, metric: str = "success_rate") -> list[tuple]
     seed_means = [sum(v) / len(v) for v in cell["seeds"].values()]
     m, s = mean_std(seed_means)
     out.append((cell["value"], m, s, len(seed_means)))
+  return out
+
+
+def line_partners(grid: dict, axis: str) -> list[str]:
+  """The axes coupled with `axis` whose values it does not determine (one plot line each).
+
+  A coupled partner that is a function of `axis` (horizon = 16, 16, 20 for n_action = 4, 8, 16)
+  adds nothing to a plot against `axis`. One that is not (beta_schedule = cosine, linear both at
+  num_train_timesteps = 100) would be averaged into a single point, so it gets its own lines.
+  """
+  group = next((g for g in grid.get("coupled", []) if axis in g), [])
+  partners = [a for a in group if a not in (axis, "seed")]
+  seen: dict[str, set] = {}
+  for value, *rest in zip(grid["axes"][axis], *(grid["axes"][a] for a in partners)):
+    seen.setdefault(str(value), set()).add(tuple(str(r) for r in rest))
+  return partners if any(len(v) > 1 for v in seen.values()) else []
+
+
+def plot_series(grid: dict, axis: str, metric: str = "success_rate") -> list[tuple]:
+  """[(label, xs, means, stds)] of `metric` vs `axis`: one line, or one per partner setting."""
+  partners = line_partners(grid, axis)
+  settings = [{}]
+  if partners:
+    settings = []
+    for vals in zip(*(grid["axes"][a] for a in partners)):
+      setting = dict(zip(partners, vals))
+      if setting not in settings:
+        settings.append(setting)
+  out = []
+  for setting in settings:
+    pts = [p for p in marginal(grid, axis, metric, where=setting) if p[1] is not None]
+    if pts:
+      out.append((_setting_text(setting) if setting else "all", [p[0] for p in pts],
+                  [p[1] for p in pts], [p[2] for p in pts]))
   return out
 
 
@@ -274,11 +314,9 @@ def report_grid(grid_dir: str, out: str) -> str:
     f.write("\n".join(md) + "\n")
   for axis, label in PLOT_AXES.items():
     if axis in grid["group_axes"] and len({str(v) for v in grid["axes"][axis]}) > 1:
-      pts = [p for p in marginal(grid, axis) if p[1] is not None]
       plot_lines(os.path.join(out, f"success_vs_{axis}.png"),
                  f"success vs {label}\n(mean over other axes; bars: std over seeds)", label,
-                 "success rate",
-                 [("all", [p[0] for p in pts], [p[1] for p in pts], [p[2] for p in pts])])
+                 "success rate", plot_series(grid, axis))
   return table
 
 

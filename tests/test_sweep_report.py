@@ -391,3 +391,57 @@ def test_report_cli(tmp_path):
   r = subprocess.run([sys.executable, "-m", "dpjax.report", str(tmp_path / "o")], cwd=ROOT,
                      capture_output=True, text=True, timeout=120, env=env)
   assert r.returncode == 1 and "error: " in r.stderr and "neither manifest.json" in r.stderr
+
+
+def _coupled_grid(root, axes, coupled, success):
+  """A grid of eval.json summaries: success[(setting tuple)] = per-seed success rates."""
+  runs = []
+  names = [a for a in axes if a != "seed"]
+  for setting, values in success.items():
+    for seed, v in enumerate(values):
+      overrides = dict(zip(names, setting), seed=seed)
+      name = ",".join(f"{a}={x}" for a, x in overrides.items())
+      eval_dir = os.path.join("runs", name, "eval")
+      runs.append(dict(name=name, overrides=overrides, eval_dir=eval_dir))
+      _write_json(os.path.join(root, eval_dir, "eval.json"),
+                  {"summary": dict(success_rate=v, mean_max_coverage=v, smoothness=1.0),
+                   "episodes": {}})
+  with open(os.path.join(root, "manifest.json"), "w") as f:
+    json.dump(dict(name="coupled", axes=axes, coupled=coupled, runs=runs), f)
+  return root
+
+
+def test_plot_lines_split_by_a_coupled_partner_only_where_it_varies(tmp_path):
+  from dpjax import report
+  # Diffusion steps coupled with the schedule: at 100 both schedules ran, so one line each.
+  success = {(10, "cos"): [0.1, 0.3], (50, "cos"): [0.5, 0.7], (100, "cos"): [0.6, 0.8],
+             (100, "linear"): [0.2, 0.4]}
+  grid = _coupled_grid(str(tmp_path / "d"), {"num_train_timesteps": [10, 50, 100, 100],
+                                             "beta_schedule": ["cos", "cos", "cos", "linear"],
+                                             "seed": [0, 1]},
+                       [["num_train_timesteps", "beta_schedule"]], success)
+  g = report.load_grid(grid)
+  assert report.line_partners(g, "num_train_timesteps") == ["beta_schedule"]
+  series = {label: (xs, ys, errs) for label, xs, ys, errs in
+            report.plot_series(g, "num_train_timesteps")}
+  assert sorted(series) == ["beta_schedule=cos", "beta_schedule=linear"]
+  xs, ys, errs = series["beta_schedule=cos"]
+  assert xs == [10, 50, 100] and ys == pytest.approx([0.2, 0.6, 0.7])
+  assert errs == pytest.approx([np.std([0.1, 0.3], ddof=1)] * 3)
+  assert series["beta_schedule=linear"][:2] == ([100], pytest.approx([0.3]))
+  # Without the split, 100 would be the average of both schedules (0.5), hiding the difference.
+  assert dict((p[0], p[1]) for p in report.marginal(g, "num_train_timesteps"))[100] == \
+      pytest.approx(0.5)
+  report.report(grid)
+  with open(os.path.join(grid, "report", "success_vs_num_train_timesteps.png"), "rb") as f:
+    assert f.read(8) == PNG
+  # A partner the axis determines (horizon of n_action) stays one line, averaged over n_obs.
+  success = {(1, 4, 16): [0.5, 0.5], (1, 16, 20): [0.2, 0.4], (2, 4, 16): [0.7, 0.7],
+             (2, 16, 20): [0.0, 0.2]}
+  grid = _coupled_grid(str(tmp_path / "h"), {"n_obs": [1, 2], "n_action": [4, 16],
+                                             "horizon": [16, 20], "seed": [0, 1]},
+                       [["n_action", "horizon"]], success)
+  g = report.load_grid(grid)
+  assert report.line_partners(g, "n_action") == []
+  ((label, xs, ys, _),) = report.plot_series(g, "n_action")
+  assert label == "all" and xs == [4, 16] and ys == pytest.approx([0.6, 0.2])
