@@ -2,6 +2,9 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -19,6 +22,18 @@ def test_pusht_is_registered_and_make_builds_it():
   assert dataclasses.is_dataclass(cfg)
   with pytest.raises(dataclasses.FrozenInstanceError):
     cfg.episode_length = 3
+
+
+def test_importing_envs_prints_nothing():
+  # mujoco-mjx prints two "Failed to import warp" lines when NVIDIA Warp is absent (the CPU
+  # machines); envs swallows exactly those, so logs hold only dpjax's own lines.
+  root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+  r = subprocess.run([sys.executable, "-c",
+                      "import envs, mujoco.mjx.warp as w; print(w.WARP_INSTALLED)"],
+                     capture_output=True, text=True, cwd=root, timeout=120,
+                     env=dict(os.environ, PYTHONPATH=root))
+  assert r.returncode == 0, r.stderr
+  assert r.stdout in ("False\n", "True\n"), r.stdout  # only the script's own line
 
 
 def test_unknown_env_lists_registered_names():
