@@ -207,6 +207,7 @@ def bench_env(env_name, batch, n_steps, iters):
   import jax
   import jax.numpy as jnp
   import envs
+  from dpjax import xla_cpu
   env = envs.make(env_name)
 
   def run(key):
@@ -220,7 +221,7 @@ def bench_env(env_name, batch, n_steps, iters):
     state, _ = jax.lax.scan(body, state, jax.random.split(jax.random.fold_in(key, 1), n_steps))
     return state.reward
 
-  fn = jax.jit(run)
+  fn = xla_cpu.jit(run)
   t0 = time.perf_counter()
   compiled = fn.lower(jax.random.PRNGKey(0)).compile()
   compile_s = time.perf_counter() - t0

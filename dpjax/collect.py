@@ -40,12 +40,12 @@ def collect(env_name: str, n_episodes: int, seed: int = 0, expert_name: str = ""
   import numpy as np
   import envs
   from envs import experts
-  from dpjax import data as data_lib, rollout as rollout_lib
+  from dpjax import data as data_lib, rollout as rollout_lib, xla_cpu
 
   env = envs.make(env_name)
   expert = experts.make_expert(env, env_name, expert_name, **(expert_config or {}))
   n_steps = int(n_steps or env.episode_length)
-  run = jax.jit(lambda key: rollout_lib.rollout(env, expert, None, key, batch, n_steps, record=True))
+  run = xla_cpu.jit(lambda key: rollout_lib.rollout(env, expert, None, key, batch, n_steps, record=True))
   episodes, successes, scores, attempted = [], [], [], 0
   labels: dict[str, list] = {}  # per-episode strategy labels, where the expert reports them
   t0 = time.time()

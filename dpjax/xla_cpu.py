@@ -1,30 +1,27 @@
-"""XLA:CPU options that dpjax and its MJX envs need, applied on import (before JAX compiles).
+"""How programs that step MJX envs are compiled on the CPU: `xla_cpu.jit` (XLA:CPU fusion
+emitters off for that program only).
 
 XLA:CPU's fusion emitters (the default in jax 0.10) compile MJX's body-tree passes over a deep
 kinematic chain into code whose run time grows steeply with depth and batch. Measured on 2 CPU
 cores, jax 0.10.2: `mjx.kinematics` of a 7-body hinge chain at batch 16 took 105 ms with them and
 0.6 ms without; the Panda arm's control step (IK + 20 substeps) at batch 16 took 16.0 s with them
-and 76 ms without (211x), and at batch 64 it no longer stalls. With them off, Push-T and hand
-physics and the DDIM chunk also ran faster there (5,091 vs 4,598 Push-T steps/s at batch 256,
-925 vs 753 hand steps/s at batch 16, 13.9 vs 21.8 ms per DDIM-10 chunk) and the U-Net training
-step was unchanged (145 ms at batch 64). XLA reads XLA_FLAGS when JAX creates its first backend,
-so this must run before any JAX computation: `import envs` and `import dpjax.<module>` both do it
-first. A flag already in XLA_FLAGS (either value) is left as the user set it. GPU compilation is
-unaffected (the flag is XLA:CPU's).
-
-XLA aborts the process on a flag it does not know, so the flag is only added for the jaxlib
-releases it was checked on (VERIFIED: 0.9.2 and 0.10.2 on the 2-core machine); on others this does
-nothing until they are checked.
+and 65-76 ms without (~200x). Push-T and hand physics and the DDIM chunk also ran faster without
+them. Training programs did not: with the emitters off for the whole process (XLA_FLAGS
+--xla_cpu_use_fusion_emitters=false) the test suite took 21 min instead of 18, its image and
+data-parallel training tests 1.5-3x longer. So the option is set per program, through
+`jax.jit(..., compiler_options=...)`, on programs that only step envs (expert collection, the env
+benchmark, the env tests; not yet the policy evaluation, whose image encoder was not measured
+with it), and only on the CPU backend of the jaxlib releases it was
+checked on (VERIFIED); elsewhere `jit` is plain `jax.jit`.
 """
 from __future__ import annotations
 
 import importlib.metadata
-import os
-import sys
-import warnings
 
-FLAG = "--xla_cpu_use_fusion_emitters=false"
-VERIFIED = ((0, 9), (0, 10))  # jaxlib (major, minor) releases that know FLAG
+import jax
+
+OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+VERIFIED = ((0, 9), (0, 10))  # jaxlib (major, minor) releases checked to accept OPTIONS
 
 
 def _jaxlib_known() -> bool:
@@ -35,34 +32,13 @@ def _jaxlib_known() -> bool:
     return False
 
 
-def _backends_initialized() -> bool:
-  if "jax" not in sys.modules:  # nothing can have run yet (and importing jax here costs ~1 s)
-    return False
-  try:
-    from jax._src import xla_bridge
-    return bool(xla_bridge.backends_are_initialized())
-  except Exception:  # a jax without this private helper: assume not yet
-    return False
+def compiler_options() -> dict | None:
+  """The compiler options for a program that steps MJX envs on this backend (None: defaults)."""
+  if jax.default_backend() == "cpu" and _jaxlib_known():
+    return dict(OPTIONS)
+  return None
 
 
-def apply() -> bool:
-  """Adds FLAG to XLA_FLAGS unless the user set that option; True if XLA will see it."""
-  flags = os.environ.get("XLA_FLAGS", "")
-  if "xla_cpu_use_fusion_emitters" in flags:
-    return FLAG in flags.split()
-  if not _jaxlib_known():
-    return False
-  if _backends_initialized():
-    import jax
-    if jax.default_backend() != "cpu":
-      return False
-    warnings.warn(f"JAX's backends were created before dpjax/envs was imported, so XLA_FLAGS "
-                  f"lacks {FLAG}: MJX arm and hand programs on the CPU may run 100x slower. "
-                  f"Import envs (or dpjax) first, or set XLA_FLAGS={FLAG}.", stacklevel=3)
-    return False
-  # First: XLA ignores every flag after a token that is not a --flag.
-  os.environ["XLA_FLAGS"] = f"{FLAG} {flags}".strip()
-  return True
-
-
-apply()
+def jit(fn, **kw):
+  """`jax.jit(fn, **kw)` with `compiler_options()`: use it for programs that step MJX envs."""
+  return jax.jit(fn, compiler_options=compiler_options(), **kw)

@@ -6,8 +6,6 @@ callers). Importing this package registers the built-in envs.
 import contextlib
 import io
 
-import dpjax.xla_cpu  # noqa: F401  (XLA:CPU flags, before anything compiles; see its docstring)
-
 
 def _import_mjx_quietly():
   # mujoco-mjx prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..." to

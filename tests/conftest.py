@@ -14,7 +14,7 @@ import pytest
 # worker would oversubscribe the cores, and MJX programs were seen to stall for many minutes
 # with every thread waiting (a 64-episode hand rollout: stalled past 15 min, 15 s with these
 # flags). Every token must be a --flag: XLA ignores all flags after a bare token (the JAX FAQ's
-# "intra_op_parallelism_threads=1" was one, and it silently dropped dpjax.xla_cpu's flag).
+# "intra_op_parallelism_threads=1" was one, and it dropped any flag a test appended after it).
 _XLA_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false"
 if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
   os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + _XLA_ONE_THREAD).strip()

@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 
 import envs
+from dpjax import xla_cpu
 from envs.arm import common
 from envs.arm import robot as robot_lib
 
@@ -58,11 +59,11 @@ def rob(env):
 @pytest.fixture(scope="module")
 def fns(env, rob):
   return dict(
-      step=jax.jit(jax.vmap(env.step)),
-      rts=jax.jit(jax.vmap(env.reset_to_state)),
-      ik=jax.jit(jax.vmap(rob.ik)),
-      fk=jax.jit(jax.vmap(rob.forward_kinematics)),
-      self_contacts=jax.jit(jax.vmap(rob.robot_self_contacts)))
+      step=xla_cpu.jit(jax.vmap(env.step)),
+      rts=xla_cpu.jit(jax.vmap(env.reset_to_state)),
+      ik=xla_cpu.jit(jax.vmap(rob.ik)),
+      fk=xla_cpu.jit(jax.vmap(rob.forward_kinematics)),
+      self_contacts=xla_cpu.jit(jax.vmap(rob.robot_self_contacts)))
 
 
 def _kin_data(rob, qs):

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 import envs
+from dpjax import xla_cpu
 
 
 def test_pusht_is_registered_and_make_builds_it():
@@ -91,7 +92,7 @@ def test_smoke_batched_episode(name):
   lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
   assert lo.shape == hi.shape == (env.action_size,)
   assert env.control_dt > 0 and isinstance(env.score_metric, str) and n > SMOKE_STEPS
-  reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+  reset, step = xla_cpu.jit(jax.vmap(env.reset)), xla_cpu.jit(jax.vmap(env.step))
 
   def check(st):
     assert set(st.obs) == set(env.observation_shapes)
