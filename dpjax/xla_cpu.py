@@ -16,6 +16,7 @@ checked on (VERIFIED); elsewhere `jit` is plain `jax.jit`.
 """
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 
 import jax
@@ -24,12 +25,18 @@ OPTIONS = {"xla_cpu_use_fusion_emitters": False}
 VERIFIED = ((0, 9), (0, 10))  # jaxlib (major, minor) releases checked to accept OPTIONS
 
 
-def _jaxlib_known() -> bool:
+@functools.lru_cache(maxsize=None)
+def _jaxlib_release() -> tuple[int, int] | None:
+  """(major, minor) of the installed jaxlib, read once (every `jit` call asks)."""
   try:
     major, minor = importlib.metadata.version("jaxlib").split(".")[:2]
-    return (int(major), int(minor)) in VERIFIED
+    return int(major), int(minor)
   except (importlib.metadata.PackageNotFoundError, ValueError):
-    return False
+    return None
+
+
+def _jaxlib_known() -> bool:
+  return _jaxlib_release() in VERIFIED
 
 
 def compiler_options() -> dict | None:
