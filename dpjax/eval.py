@@ -87,7 +87,8 @@ class Evaluator:
     self.n_episodes = int(n_episodes)
     self.n_steps = int(n_steps or self.env.episode_length)
     self.rng = jax.random.PRNGKey(seed)
-    self._fn = jax.jit(lambda params, rng: rollout_lib.rollout(
+    from dpjax import xla_cpu
+    self._fn = xla_cpu.jit(lambda params, rng: rollout_lib.rollout(
         self.env, policy, params, rng, self.n_episodes, self.n_steps,
         keep_states=min(int(keep_states), self.n_episodes)))
     self._compiled = None

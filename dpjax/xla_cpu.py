@@ -9,10 +9,12 @@ and 65-76 ms without (~200x). Push-T and hand physics and the DDIM chunk also ra
 them. Training programs did not: with the emitters off for the whole process (XLA_FLAGS
 --xla_cpu_use_fusion_emitters=false) the test suite took 21 min instead of 18, its image and
 data-parallel training tests 1.5-3x longer. So the option is set per program, through
-`jax.jit(..., compiler_options=...)`, on programs that only step envs (expert collection, the env
-benchmark, the env tests; not yet the policy evaluation, whose image encoder was not measured
-with it), and only on the CPU backend of the jaxlib releases it was
-checked on (VERIFIED); elsewhere `jit` is plain `jax.jit`.
+`jax.jit(..., compiler_options=...)`, on programs that step envs: expert collection, the env
+benchmark, the env tests, and the policy evaluation (Push-T, 2 cores, jax 0.10.2: a 64-128 U-Net
+with DDIM-10 over 100 episodes ran in 10.4 s instead of 11.7 s and compiled in 9.5 s instead of
+12.1 s; the 64 px image policy of pusht_image_cpu.flags over 20 episodes in 3.7 s instead of
+4.1 s, compiling in 11.4 s instead of 14.7 s). Only on the CPU backend of the jaxlib releases it
+was checked on (VERIFIED); elsewhere `jit` is plain `jax.jit`.
 """
 from __future__ import annotations
 
