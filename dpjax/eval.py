@@ -81,13 +81,12 @@ class Evaluator:
   def __init__(self, env, policy, n_episodes: int, n_steps: int | None = None, seed: int = 0,
                keep_states: int = 0):
     import jax
-    from dpjax import rollout as rollout_lib
+    from dpjax import rollout as rollout_lib, xla_cpu
     self.env = make_env(env, policy)
     self.policy = policy
     self.n_episodes = int(n_episodes)
     self.n_steps = int(n_steps or self.env.episode_length)
     self.rng = jax.random.PRNGKey(seed)
-    from dpjax import xla_cpu
     self._fn = xla_cpu.jit(lambda params, rng: rollout_lib.rollout(
         self.env, policy, params, rng, self.n_episodes, self.n_steps,
         keep_states=min(int(keep_states), self.n_episodes)))

@@ -10,12 +10,10 @@ them. Training programs did not: with the emitters off for the whole process (XL
 --xla_cpu_use_fusion_emitters=false) the test suite took 21 min instead of 18, its image and
 data-parallel training tests 1.5-3x longer. So the option is set per program, through
 `jax.jit(..., compiler_options=...)`, on programs that step envs: expert collection, the env
-benchmark, the env tests, and the policy evaluation (Push-T, 2 cores, jax 0.10.2: a 64-128 U-Net
-with DDIM-10 over 100 episodes ran in 10.4 s instead of 11.7 s and compiled in 9.5 s instead of
-12.1 s; the 64 px image policy of pusht_image_cpu.flags over 20 episodes in 3.7 s instead of
-4.1 s, compiling in 11.4 s instead of 14.7 s; an arm_block_push state policy, 16 episodes x 8
-control steps, in 0.56 s instead of 148 s). Only on the CPU backend of the jaxlib releases it
-was checked on (VERIFIED); elsewhere `jit` is plain `jax.jit`.
+benchmark, the env tests and the policy evaluation (an arm policy evaluated over 16 episodes x 8
+steps on 2 cores: 0.56 s instead of 148 s; Push-T state and image evaluations ~10% faster,
+compiling ~20% faster; BENCHMARKS.md, "XLA:CPU fusion emitters and the arm"). Only on the CPU backend of the
+jaxlib releases it was checked on (VERIFIED); elsewhere `jit` is plain `jax.jit`.
 """
 from __future__ import annotations
 
