@@ -778,10 +778,14 @@ def _counts(rows: list[dict]) -> str:
   return ", ".join(f"{n[s]} {s}" for s in order if n[s] or s in order[:5])
 
 
-def format_status(manifest: dict, rows: list[dict]) -> str:
+def format_status(manifest: dict, rows: list[dict], grid_dir: str | None = None) -> str:
+  where = grid_dir or manifest["grid_dir"]
+  if grid_dir and manifest.get("grid_dir") and (os.path.realpath(manifest["grid_dir"])
+                                                != os.path.realpath(grid_dir)):
+    where += f", launched in {manifest['grid_dir']}"
   cols = [("name", "run"), ("status", "status"), ("steps", "step"),
           ("success_rate", "success"), ("mean_max_coverage", "coverage"), ("detail", "detail")]
-  lines = [f"grid {manifest['name']} ({manifest['grid_dir']}): {len(rows)} runs: {_counts(rows)}",
+  lines = [f"grid {manifest['name']} ({where}): {len(rows)} runs: {_counts(rows)}",
            "| " + " | ".join(h for _, h in cols) + " |", "|" + "---|" * len(cols)]
   for r in rows:
     r = dict(r, steps=f"{r['step'] if r['step'] is not None else '-'}/{r['num_steps']}")
@@ -1272,7 +1276,7 @@ def status(grid_dir: str, as_json: bool = False, log=print) -> int:
   if as_json:
     log(json.dumps(rows, indent=1))
   else:
-    log(format_status(manifest, rows))
+    log(format_status(manifest, rows, grid_dir))
     jobs = manifest.get("slurm_jobs") or []
     if jobs:
       active = _active_jobs(manifest)

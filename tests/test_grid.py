@@ -360,6 +360,8 @@ def test_local_grid_runs_then_skips_reevaluates_and_resumes(tmp_path, jax_cache)
   assert [r["status"] for r in after] == ["finished"] * 4
   assert [dict(r, log=None) for r in after] == [dict(r, log=None) for r in before]
   assert all(r["log"].startswith(str(moved)) and os.path.exists(r["log"]) for r in after)
+  header = grid.format_status(grid.load_manifest(str(moved)), after, str(moved)).splitlines()[0]
+  assert f"({moved}, launched in {g})" in header, header
 
 
 def test_a_failing_run_is_failed_with_exit_code_and_error(tmp_path):
