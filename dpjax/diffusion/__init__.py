@@ -2,6 +2,7 @@
 
 from dpjax.diffusion.samplers import (
     METHODS,
+    TIMESTEP_SPACINGS,
     ddim_step,
     ddpm_step,
     inference_timesteps,
@@ -25,6 +26,7 @@ __all__ = [
     "METHODS",
     "PREDICTION_TYPES",
     "SCHEDULE_NAMES",
+    "TIMESTEP_SPACINGS",
     "NoiseSchedule",
     "add_noise",
     "alpha_cumprod_at",

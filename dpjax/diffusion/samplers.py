@@ -2,9 +2,20 @@
 
 Single steps mirror diffusers' ``DDPMScheduler.step`` (variance_type
 'fixed_small') and ``DDIMScheduler.step`` (set_alpha_to_one=True,
-steps_offset=0, use_clipped_model_output=False), both with 'leading'
-timestep spacing.  ``sample`` runs the whole reverse chain as one
-``lax.scan`` so it compiles to a single loop under ``jax.jit``.
+steps_offset=0, use_clipped_model_output=False).  The inference timesteps
+follow diffusers' ``timestep_spacing`` (``TIMESTEP_SPACINGS``):
+
+  leading   (the default, the reference's) arange(n) * (T // n), reversed:
+            ends at 0 and starts at (n - 1) * (T // n), so one step is a
+            single denoiser call at t = 0 on pure noise.
+  trailing  round(arange(T, 0, -T / n)) - 1: starts at T - 1, the pure-noise
+            end (Lin et al. 2024, "Common Diffusion Noise Schedules and Sample
+            Steps are Flawed"); the better choice for 1-4 steps.
+  linspace  round(linspace(0, T - 1, n)), reversed: from T - 1 to 0 (n = 1
+            gives [0], like 'leading').
+
+``sample`` runs the whole reverse chain as one ``lax.scan`` so it compiles to
+a single loop under ``jax.jit``.
 """
 
 from __future__ import annotations
@@ -26,6 +37,7 @@ from dpjax.diffusion.schedules import (
 )
 
 METHODS = ("ddim", "ddpm")
+TIMESTEP_SPACINGS = ("leading", "trailing", "linspace")
 
 # diffusers clamps the posterior variance so log/sqrt stay finite at t = 0.
 _MIN_VARIANCE = 1e-20
@@ -49,29 +61,71 @@ def _check_counts(num_train_timesteps, num_inference_steps) -> None:
         )
 
 
-def inference_timesteps(num_train_timesteps: int, num_inference_steps: int) -> np.ndarray:
-    """Descending int32 timesteps with diffusers' 'leading' spacing.
+def _check_spacing(spacing) -> None:
+    if spacing not in TIMESTEP_SPACINGS:
+        raise ValueError(
+            f"unknown timestep_spacing {spacing!r}; expected one of {TIMESTEP_SPACINGS}"
+        )
 
-    step_ratio = T // n; timesteps = arange(n) * step_ratio, reversed.  The
-    last timestep is always 0.
+
+def inference_timesteps(
+    num_train_timesteps: int, num_inference_steps: int, spacing: str = "leading"
+) -> np.ndarray:
+    """Descending int32 timesteps with diffusers' ``timestep_spacing``.
+
+    With T = num_train_timesteps, n = num_inference_steps (diffusers'
+    ``set_timesteps`` with steps_offset = 0):
+      leading:  (arange(n) * (T // n))[::-1]; the last timestep is always 0.
+      trailing: round(arange(T, 0, -T / n)) - 1; the first is always T - 1.
+                np.round rounds halves to even (T = 100, n = 8: 87.5 -> 88,
+                62.5 -> 62).  For some (T, n) the float arange yields an
+                (n+1)-th value that rounds to -1 (T = 100, n = 29); diffusers
+                would keep it, here the first n are kept.
+      linspace: round(linspace(0, T - 1, n))[::-1]; from T - 1 to 0.
 
     Raises:
-      ValueError: unless 1 <= num_inference_steps <= num_train_timesteps.
+      ValueError: unless 1 <= num_inference_steps <= num_train_timesteps, or
+        for an unknown spacing.
     """
     _check_counts(num_train_timesteps, num_inference_steps)
-    step_ratio = num_train_timesteps // num_inference_steps
-    return (np.arange(num_inference_steps, dtype=np.int64) * step_ratio)[::-1].astype(
-        np.int32
-    )
+    _check_spacing(spacing)
+    T, n = num_train_timesteps, num_inference_steps
+    if spacing == "leading":
+        ts = (np.arange(n, dtype=np.int64) * (T // n))[::-1]
+    elif spacing == "trailing":
+        ts = (np.round(np.arange(T, 0, -T / n)).astype(np.int64) - 1)[:n]
+    else:
+        ts = np.linspace(0, T - 1, n).round()[::-1].astype(np.int64)
+    if len(ts) != n or ts.min() < 0 or ts.max() > T - 1 or np.any(np.diff(ts) >= 0):
+        raise ValueError(  # not expected for 1 <= n <= T; guards the formulas above
+            f"{spacing!r} spacing gave timesteps {ts.tolist()} for T={T}, n={n}: need {n} "
+            f"strictly descending values in [0, {T - 1}]"
+        )
+    return ts.astype(np.int32)
 
 
 def timestep_pairs(
-    num_train_timesteps: int, num_inference_steps: int
+    num_train_timesteps: int, num_inference_steps: int, spacing: str = "leading"
 ) -> Tuple[np.ndarray, np.ndarray]:
-    """(t, prev_t) int32 arrays for each inference step; prev_t = t - T // n,
-    which is negative (meaning 'clean', abar = 1) on the last step."""
-    ts = inference_timesteps(num_train_timesteps, num_inference_steps)
-    prev = ts - np.int32(num_train_timesteps // num_inference_steps)
+    """(t, prev_t) int32 arrays for each inference step.
+
+    prev_t is where the step goes: the next timestep of the sequence, and -1
+    (negative means 'clean', abar = 1) after the last one.  For 'leading' it
+    is computed as t - T // n, identical in effect (the last step's prev_t is
+    -T // n, also 'clean').
+
+    diffusers' DDPMScheduler uses the next timestep like this, while its
+    DDIMScheduler.step uses t - T // n for every spacing; the two agree
+    whenever the spacing is uniform: always for 'leading', and for
+    'trailing' when T % n == 0 (e.g. the default T = 100 with n in 1, 2, 4, 5,
+    10, 20, 25, 50, 100).  Elsewhere diffusers' DDIM steps to timesteps the
+    sequence does not visit; here both samplers follow the sequence.
+    """
+    ts = inference_timesteps(num_train_timesteps, num_inference_steps, spacing)
+    if spacing == "leading":
+        prev = ts - np.int32(num_train_timesteps // num_inference_steps)
+    else:
+        prev = np.append(ts[1:], -1)
     return ts, prev.astype(np.int32)
 
 
@@ -210,13 +264,14 @@ def sample(
     num_inference_steps: int,
     method: str = "ddim",
     eta: Union[float, jnp.ndarray] = 0.0,
+    timestep_spacing: str = "leading",
 ) -> jnp.ndarray:
     """Runs the reverse diffusion chain from x_T to x_0 as one ``lax.scan``.
 
     Pure and traceable: wrap it (or the function calling it) in ``jax.jit``;
-    ``num_inference_steps`` and ``method`` must be Python values.  Works
-    under ``jax.vmap`` and inside other scans; ``denoise_fn`` may close over
-    traced params.
+    ``num_inference_steps``, ``method`` and ``timestep_spacing`` must be
+    Python values.  Works under ``jax.vmap`` and inside other scans;
+    ``denoise_fn`` may close over traced params.
 
     Randomness: ``init_key, loop_key = split(rng)``; x_T = normal(init_key,
     shape) when a shape is given; step i uses ``split(loop_key, n)[i]``.
@@ -228,16 +283,21 @@ def sample(
       rng: a PRNG key.
       x_T: a shape tuple (B, ...) to draw float32 N(0, I) from, or the
         initial noise array itself.
-      num_inference_steps: 1 <= n <= T ('leading' spacing, step T // n).
-      method: 'ddim' or 'ddpm'.  n == T with 'ddpm' is Ho et al.'s sampler.
+      num_inference_steps: 1 <= n <= T.
+      method: 'ddim' or 'ddpm'.  n == T with 'ddpm' is Ho et al.'s sampler
+        (every spacing gives T - 1, ..., 0 then).
       eta: DDIM stochasticity (ignored by 'ddpm').
+      timestep_spacing: 'leading', 'trailing' or 'linspace' (see
+        ``inference_timesteps`` and ``timestep_pairs``).
 
     Returns:
       The final sample x_0, same shape as x_T.
     """
     if method not in METHODS:
         raise ValueError(f"unknown method {method!r}; expected one of {METHODS}")
-    ts, prevs = timestep_pairs(schedule.num_train_timesteps, num_inference_steps)
+    ts, prevs = timestep_pairs(
+        schedule.num_train_timesteps, num_inference_steps, timestep_spacing
+    )
     init_key, loop_key = jax.random.split(rng)
     shape = _initial_shape(x_T)
     if shape is not None:

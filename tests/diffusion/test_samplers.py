@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from dpjax.diffusion import (
+    TIMESTEP_SPACINGS,
     add_noise,
     ddim_step,
     ddpm_step,
@@ -101,6 +102,102 @@ def test_inference_timesteps_leading_spacing():
 def test_inference_timesteps_bad_counts(n):
     with pytest.raises(ValueError):
         inference_timesteps(100, n)
+
+
+# Written out by hand for T = 100 (np.round rounds halves to even: trailing n = 8 goes through
+# 100 - 12.5 i = 100, 87.5, 75, 62.5, 50, 37.5, 25, 12.5 -> 100, 88, 75, 62, 50, 38, 25, 12;
+# n = 3 through 100, 66.67, 33.33; linspace n = 8 through 99 i / 7 = 0, 14.14, 28.29, 42.43,
+# 56.57, 70.71, 84.86, 99).
+SPACING_CASES = {
+    ("leading", 1): [0],
+    ("leading", 3): [66, 33, 0],
+    ("leading", 8): [84, 72, 60, 48, 36, 24, 12, 0],
+    ("leading", 10): [90, 80, 70, 60, 50, 40, 30, 20, 10, 0],
+    ("trailing", 1): [99],
+    ("trailing", 3): [99, 66, 32],
+    ("trailing", 8): [99, 87, 74, 61, 49, 37, 24, 11],
+    ("trailing", 10): [99, 89, 79, 69, 59, 49, 39, 29, 19, 9],
+    ("linspace", 1): [0],
+    ("linspace", 3): [99, 50, 0],
+    ("linspace", 8): [99, 85, 71, 57, 42, 28, 14, 0],
+    ("linspace", 10): [99, 88, 77, 66, 55, 44, 33, 22, 11, 0],
+}
+
+
+def _diffusers_timesteps(spacing, T, n):
+    """diffusers' set_timesteps (steps_offset = 0), written out again."""
+    if spacing == "leading":
+        return (np.arange(0, n) * (T // n)).round()[::-1].astype(np.int64)
+    if spacing == "trailing":
+        return np.round(np.arange(T, 0, -T / n)).astype(np.int64) - 1
+    return np.linspace(0, T - 1, n).round()[::-1].copy().astype(np.int64)
+
+
+@pytest.mark.parametrize("spacing,n", sorted(SPACING_CASES))
+def test_timestep_spacings_hand_written(spacing, n):
+    want = SPACING_CASES[(spacing, n)]
+    assert _diffusers_timesteps(spacing, 100, n).tolist() == want  # the table is diffusers'
+    ts = inference_timesteps(100, n, spacing)
+    assert ts.dtype == np.int32 and ts.tolist() == want
+    t, p = timestep_pairs(100, n, spacing)
+    assert t.tolist() == want and p.dtype == np.int32
+    if spacing == "leading":
+        assert p.tolist() == [x - 100 // n for x in want]
+    else:  # the next timestep of the sequence, and -1 (clean) after the last
+        assert p.tolist() == want[1:] + [-1]
+
+
+@pytest.mark.parametrize("T", [1, 7, 10, 60, 100, 1000])
+def test_timestep_spacings_against_diffusers_formulas(T):
+    for n in sorted({1, 2, 3, 5, 8, 10, 16, T // 3, T // 2, T - 1, T} & set(range(1, T + 1))):
+        for spacing in TIMESTEP_SPACINGS:
+            ts = inference_timesteps(T, n, spacing)
+            ref = _diffusers_timesteps(spacing, T, n)
+            assert ts.tolist() == ref.tolist(), (spacing, T, n)
+            assert len(ts) == n and ts.max() <= T - 1 and ts.min() >= 0
+            assert np.all(np.diff(ts) < 0)
+            t, p = timestep_pairs(T, n, spacing)
+            assert np.all(p < t) and np.all(p[:-1] >= 0) and p[-1] < 0
+            if spacing != "leading":
+                np.testing.assert_array_equal(p[:-1], t[1:])
+        assert inference_timesteps(T, n, "trailing")[0] == T - 1
+        assert inference_timesteps(T, n, "leading")[-1] == 0
+    # n == T: every spacing is every timestep.
+    for spacing in TIMESTEP_SPACINGS:
+        np.testing.assert_array_equal(inference_timesteps(T, T, spacing), np.arange(T)[::-1])
+
+
+def test_trailing_keeps_n_steps_where_the_float_arange_overshoots():
+    # np.arange(100, 0, -100/29) has 30 values (float rounding of the stop test), the last one
+    # rounding to 0 -> timestep -1; the first 29 are diffusers' and a valid sequence.
+    raw = np.round(np.arange(100, 0, -100 / 29)).astype(np.int64) - 1
+    assert len(raw) == 30 and raw[-1] == -1
+    ts = inference_timesteps(100, 29, "trailing")
+    assert ts.tolist() == raw[:29].tolist() and ts[-1] == 2
+
+
+def test_trailing_prev_is_t_minus_step_ratio_when_n_divides_T():
+    """diffusers' DDIMScheduler steps to t - T // n; that is the next timestep whenever the
+    trailing spacing is uniform (T % n == 0)."""
+    for n in (1, 2, 4, 5, 10, 20, 25, 50, 100):
+        t, p = timestep_pairs(100, n, "trailing")
+        np.testing.assert_array_equal(p, t - 100 // n)
+    t, p = timestep_pairs(100, 3, "trailing")  # 99, 66, 32: not uniform, so they differ
+    assert p.tolist() == [66, 32, -1] and (t - 100 // 3).tolist() == [66, 33, -1]
+
+
+@pytest.mark.parametrize("spacing", ["Trailing", "uniform", "", None])
+def test_unknown_timestep_spacing_is_refused(spacing):
+    with pytest.raises(ValueError, match="leading.*trailing.*linspace"):
+        inference_timesteps(100, 10, spacing)
+    with pytest.raises(ValueError, match="unknown timestep_spacing"):
+        sample(lambda x, t: x, make_schedule(), jax.random.key(0), (2, 3),
+               num_inference_steps=4, timestep_spacing=spacing)
+
+
+def test_linspace_with_more_steps_than_timesteps_is_refused():
+    with pytest.raises(ValueError, match="num_inference_steps"):
+        inference_timesteps(10, 11, "linspace")
 
 
 # ---------------------------------------------------------------- single steps
@@ -280,6 +377,95 @@ def test_scan_equals_python_loop(method, n, eta):
     got = jax.jit(lambda k: sample(fn, s, k, (3, 4, 2), num_inference_steps=n, method=method, eta=eta))(key)
     ref = _python_loop(fn, s, key, (3, 4, 2), n, method, eta)
     np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=1e-5, atol=1e-6)
+
+
+def _linear_denoiser_np(x, t):
+    """A fixed closed-form denoiser, linear in x and t (float64 numpy; t a scalar)."""
+    return 0.6 * x - 0.4 * np.roll(x, 1, axis=-1) + 0.004 * t - 0.1
+
+
+def _linear_denoiser(x, t):
+    return 0.6 * x - 0.4 * jnp.roll(x, 1, axis=-1) + 0.004 * t[:, None, None].astype(x.dtype) - 0.1
+
+
+@pytest.mark.parametrize("spacing,n", [("trailing", 3), ("trailing", 8), ("trailing", 10),
+                                       ("linspace", 8)])
+@pytest.mark.parametrize("clip", [True, False])
+def test_ddim_chain_matches_float64_numpy(spacing, n, clip):
+    """The whole scanned DDIM (eta = 0) chain vs a float64 numpy re-computation that walks the
+    diffusers timesteps, each step going to the next timestep (to clean after the last)."""
+    T = 100
+    s = make_schedule("squaredcos_cap_v2", T, clip_sample=clip)
+    abar = ref_abar("squaredcos_cap_v2", T)
+    x_T = np.random.default_rng(n).normal(size=(4, 6, 2)).astype(np.float32)
+    got = jax.jit(lambda x: sample(_linear_denoiser, s, jax.random.key(0), x,
+                                   num_inference_steps=n, timestep_spacing=spacing))(x_T)
+    ts = _diffusers_timesteps(spacing, T, n)
+    x = x_T.astype(np.float64)
+    for i, t in enumerate(ts):
+        prev = ts[i + 1] if i + 1 < n else -1
+        x = ref_ddim_step(abar, "epsilon", 1.0 if clip else None, _linear_denoiser_np(x, t),
+                          t, prev, x, 0.0, 0.0)
+    np.testing.assert_allclose(np.asarray(got, np.float64), x, rtol=1e-4, atol=2e-5)
+    # The spacing was applied: 'leading' visits other timesteps and ends elsewhere.
+    lead = sample(_linear_denoiser, s, jax.random.key(0), x_T, num_inference_steps=n)
+    assert np.max(np.abs(np.asarray(lead) - np.asarray(got))) > 1e-2
+
+
+@pytest.mark.parametrize("n", [3, 8])
+def test_ddpm_chain_trailing_matches_float64_numpy(n):
+    """One DDPM chain with trailing spacing, its noise drawn as `sample` documents it (x_T from
+    init_key, step i from split(loop_key, n)[i]), vs float64 numpy steps."""
+    T = 100
+    s = make_schedule("squaredcos_cap_v2", T, clip_sample=True)
+    abar = ref_abar("squaredcos_cap_v2", T)
+    key = jax.random.key(11)
+    shape = (4, 6, 2)
+    got = jax.jit(lambda k: sample(_linear_denoiser, s, k, shape, num_inference_steps=n,
+                                   method="ddpm", timestep_spacing="trailing"))(key)
+    init_key, loop_key = jax.random.split(key)
+    x = np.asarray(jax.random.normal(init_key, shape, jnp.float32), np.float64)
+    zs = [np.asarray(jax.random.normal(k, shape, jnp.float32), np.float64)
+          for k in jax.random.split(loop_key, n)]
+    ts = _diffusers_timesteps("trailing", T, n)
+    for i, t in enumerate(ts):
+        prev = ts[i + 1] if i + 1 < n else -1
+        x = ref_ddpm_step(abar, "epsilon", 1.0, _linear_denoiser_np(x, t), t, prev, x, zs[i])
+    np.testing.assert_allclose(np.asarray(got, np.float64), x, rtol=1e-4, atol=2e-5)
+
+
+def test_one_step_trailing_denoises_where_leading_does_not():
+    """Why 'trailing' exists. Data x0 ~ N(c, sd^2) per coordinate, with its exact
+    epsilon-predictor. One DDIM step with 'trailing' is a call at t = T - 1 (x_T is pure noise,
+    as the chain assumes) that goes to clean: x0_hat = E[x0 | x_T] ~ c. With 'leading' the one
+    call is at t = 0, where the denoiser takes its input for nearly clean data: it returns
+    E[x0 | x_0 = x_T] ~ x_T, far from the data."""
+    s = make_schedule("squaredcos_cap_v2", 100, clip_sample=False)
+    abar = ref_abar("squaredcos_cap_v2", 100)
+    c, sd = X_STAR, 0.1
+
+    def eps_gauss(x_t, t):
+        a = s.alphas_cumprod[t][:, None, None]
+        return jnp.sqrt(1 - a) * (x_t - jnp.sqrt(a) * c) / (a * sd**2 + 1 - a)
+
+    key = jax.random.key(0)
+    x_T = np.asarray(jax.random.normal(jax.random.split(key)[0], (256, 3, 2)), np.float64)
+    one = lambda fn, sp: np.asarray(sample(fn, s, key, (256, 3, 2), num_inference_steps=1,
+                                           timestep_spacing=sp), np.float64)
+    trailing, leading = one(eps_gauss, "trailing"), one(eps_gauss, "leading")
+    assert np.max(np.abs(trailing - c)) < 2e-3
+    # Leading returns the posterior mean at t = 0, in closed form
+    # E[x0 | x_t] = c + sqrt(a) sd^2 / (a sd^2 + 1 - a) (x_t - sqrt(a) c) with a = abar_0.
+    a0 = abar[0]
+    want = c + np.sqrt(a0) * sd**2 / (a0 * sd**2 + 1 - a0) * (x_T - np.sqrt(a0) * c)
+    np.testing.assert_allclose(leading, want, rtol=1e-4, atol=1e-4)
+    assert np.mean(np.abs(leading - c)) > 0.5                       # far from the data
+    assert np.mean(np.abs(leading - x_T)) < 0.1 * np.mean(np.abs(x_T - c))  # ~ the noise
+    # With a point mass (sd -> 0) the exact predictor knows x0 = c at every t, so one step
+    # recovers c from either end: the failure needs a denoiser that trusts its t, as a trained
+    # one does.
+    assert np.max(np.abs(one(oracle(s, X_STAR), "trailing") - c)) < 2e-3
+    assert np.max(np.abs(one(oracle(s, X_STAR), "leading") - c)) < 2e-3
 
 
 def test_initial_noise_array_and_determinism():
