@@ -62,6 +62,8 @@ class TrainConfig:
   sampler: str = "ddim"             # inference sampler: "ddim" | "ddpm"
   num_inference_steps: int = 10     # denoising steps at inference (reference DDIM 10)
   eta: float = 0.0                  # DDIM eta (0 = deterministic)
+  timestep_spacing: str = "leading"  # inference timestep spacing: "leading" (reference) |
+                                     # "trailing" (starts at T-1; better at 1-4 steps) | "linspace"
   # --- optimisation --------------------------------------------------------------------------
   batch_size: int = 256             # global batch (split over devices)
   num_steps: int = 10_000           # optimisation steps
@@ -121,7 +123,7 @@ RUNTIME_KEYS = frozenset({
     "workdir", "seeds", "dataset", "dataset_keys", "pretrained_encoder", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
     "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
-    "num_inference_steps", "eta", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",
+    "num_inference_steps", "eta", "timestep_spacing", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",
 })
 
 CHOICES = {
@@ -129,20 +131,28 @@ CHOICES = {
     "obs_norm": ("limits", "gaussian"), "dtype": ("float32", "bfloat16"),
     "beta_schedule": ("linear", "scaled_linear", "squaredcos_cap_v2"),
     "prediction_type": ("epsilon", "sample", "v_prediction"), "sampler": ("ddim", "ddpm"),
+    "timestep_spacing": ("leading", "trailing", "linspace"),
     "lr_schedule": ("cosine", "constant"), "ema": ("warmup", "fixed", "off"),
 }
 
 
 def _field_help() -> dict[str, str]:
-  """Each field's trailing comment in this file is its flag's help text (one source of truth)."""
+  """Each field's trailing comment in this file is its flag's help text (one source of truth),
+  with the comment-only lines below it that start in the same column (its continuation)."""
   import inspect
   import re
   src = inspect.getsource(TrainConfig)
   out = {}
+  name, column = None, -1
   for line in src.splitlines():
-    m = re.match(r"\s+(\w+): [^=]+=.*?#\s*(.*)$", line)
+    m = re.match(r"\s+(\w+): [^=]+=.*?(#\s*)(.*)$", line)
     if m:
-      out[m.group(1)] = m.group(2)
+      name, column = m.group(1), m.start(2)
+      out[name] = m.group(3)
+    elif name and line.find("#") == column and not line[:column].strip():
+      out[name] += " " + line[column + 1:].strip()
+    else:
+      name = None
   return out
 
 

@@ -29,6 +29,8 @@ def define_flags():
   flags.DEFINE_integer("seed", 100_000, "seed of the evaluation reset states and noise")
   flags.DEFINE_enum("sampler", "", ["", "ddim", "ddpm"], "sampler (default: checkpoint's)")
   flags.DEFINE_integer("num_inference_steps", 0, "denoising steps (0 = checkpoint's)")
+  flags.DEFINE_enum("timestep_spacing", "", ["", "leading", "trailing", "linspace"],
+                    "inference timestep spacing (default: checkpoint's); trailing starts at T-1")
   flags.DEFINE_integer("n_action", 0, "executed actions per replan (0 = checkpoint's)")
   flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
   flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/eval)")
@@ -151,6 +153,8 @@ def main(argv):
       overrides["sampler"] = FLAGS.sampler
     if FLAGS.num_inference_steps:
       overrides["num_inference_steps"] = FLAGS.num_inference_steps
+    if FLAGS.timestep_spacing:
+      overrides["timestep_spacing"] = FLAGS.timestep_spacing
     policy, params, meta = policy_lib.load(FLAGS.checkpoint, use_ema=not FLAGS.no_ema, **overrides)
     if FLAGS.n_action:
       policy = policy_lib.with_n_action(policy, FLAGS.n_action)
@@ -176,6 +180,7 @@ def main(argv):
   summary.update(env=env_name, checkpoint=os.path.abspath(FLAGS.checkpoint),
                  policy=policy.kind, sampler=getattr(policy, "sampler", None),
                  num_inference_steps=getattr(policy, "num_inference_steps", None),
+                 timestep_spacing=getattr(policy, "timestep_spacing", None),
                  n_action=policy.chunk.n_action, compile_s=ev.compile_s, run_s=elapsed,
                  device=str(jax.devices()[0].device_kind), seed=FLAGS.seed)
   per_episode = {k: np.asarray(v).tolist() for k, v in result.items() if k != "trajectory"}

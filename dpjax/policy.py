@@ -217,22 +217,30 @@ class DiffusionPolicy(ChunkPolicy):
 
   def __init__(self, net, normalizer, chunk, action_dim, schedule: diffusion.NoiseSchedule,
                num_inference_steps: int = 10, sampler: str = "ddim", eta: float = 0.0,
-               encoder=None, image_size: int = 0):
+               encoder=None, image_size: int = 0, timestep_spacing: str = "leading"):
     super().__init__(net, normalizer, chunk, action_dim, encoder, image_size)
     self.schedule = schedule
     self.num_inference_steps = int(num_inference_steps)
     self.sampler = sampler
     self.eta = float(eta)
+    self.timestep_spacing = timestep_spacing
     if self.sampler not in ("ddim", "ddpm"):
       raise ValueError(f"unknown sampler {sampler!r}; use 'ddim' or 'ddpm'")
     if not 1 <= self.num_inference_steps <= schedule.num_train_timesteps:
       raise ValueError(f"num_inference_steps={num_inference_steps} must be in "
                        f"[1, num_train_timesteps={schedule.num_train_timesteps}]")
+    if self.timestep_spacing not in diffusion.TIMESTEP_SPACINGS:
+      raise ValueError(f"unknown timestep_spacing {timestep_spacing!r}; use one of "
+                       f"{', '.join(map(repr, diffusion.TIMESTEP_SPACINGS))}")
 
-  def with_sampler(self, sampler: str, num_inference_steps: int, eta: float = 0.0):
-    """The same trained policy with another sampler (evaluation-time sweeps need no retraining)."""
+  def with_sampler(self, sampler: str, num_inference_steps: int, eta: float = 0.0,
+                   timestep_spacing: str | None = None):
+    """The same trained policy with another sampler (evaluation-time sweeps need no retraining);
+    `timestep_spacing` None keeps this policy's."""
+    spacing = self.timestep_spacing if timestep_spacing is None else timestep_spacing
     return DiffusionPolicy(self.net, self.normalizer, self.chunk, self.action_dim, self.schedule,
-                           num_inference_steps, sampler, eta, self.encoder, self.image_size)
+                           num_inference_steps, sampler, eta, self.encoder, self.image_size,
+                           timestep_spacing=spacing)
 
   def loss(self, params, batch, key):
     """Denoising loss on one batch of normalised windows {'obs': [B,n_obs,D], 'action': [B,H,Da]}."""
@@ -257,7 +265,7 @@ class DiffusionPolicy(ChunkPolicy):
 
     return diffusion.sample(denoise, self.schedule, key, shape,
                             num_inference_steps=self.num_inference_steps, method=self.sampler,
-                            eta=self.eta)
+                            eta=self.eta, timestep_spacing=self.timestep_spacing)
 
 
 class BCPolicy(ChunkPolicy):
@@ -320,7 +328,8 @@ def make_policy(cfg, normalizer: Normalizer, obs_dim: int, action_dim: int) -> C
                                      clip_sample=cfg.clip_sample)
   return DiffusionPolicy(net, normalizer, chunk, action_dim, schedule,
                          num_inference_steps=cfg.num_inference_steps, sampler=cfg.sampler,
-                         eta=cfg.eta, encoder=encoder, image_size=image_size)
+                         eta=cfg.eta, encoder=encoder, image_size=image_size,
+                         timestep_spacing=cfg.timestep_spacing)
 
 
 def make_encoder(cfg):
@@ -356,7 +365,8 @@ def load(checkpoint_dir: str, use_ema: bool = True, step: int | None = None, **o
   """Load a trained policy from a run workdir (best/ if present) or a checkpoint directory.
 
   Returns (policy, params, meta). `overrides` may change inference-only settings, e.g.
-  sampler='ddpm', num_inference_steps=100.
+  sampler='ddpm', num_inference_steps=100, timestep_spacing='trailing'. A checkpoint saved before
+  a config field existed loads with that field's default (timestep_spacing: 'leading').
   """
   from dpjax import checkpoint, config as config_lib, state as state_lib
   step, meta = checkpoint.read_meta(checkpoint_dir, step)

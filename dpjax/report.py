@@ -12,8 +12,8 @@ DIR is either
 Grids: runs are grouped by every axis except `seed`; each group's row holds mean and std over its
 seeds of success_rate, mean_max_coverage, smoothness and the batch-1 chunk latency (latency_ms
 from the run's eval summary, else from a sweep.json beside the run for the same sampler / steps /
-n_action, else none). std is the SAMPLE standard deviation over seeds (ddof=1, the spread a new
-seed would show); with one seed it is undefined and left empty. A run without results is listed
+n_action / timestep spacing, else none). std is the SAMPLE standard deviation over seeds (ddof=1,
+the spread a new seed would show); with one seed it is undefined and left empty. A run without results is listed
 as missing (with the reason) and counts in no mean, so a group's `n_seeds` says what its mean
 rests on. "Best setting" takes the highest success / coverage and the lowest smoothness (mean
 squared change between consecutive actions: lower is smoother) and latency; ties go to the first
@@ -23,7 +23,9 @@ n_action, n_obs and num_train_timesteps, averaged over the other axes per seed, 
 = std over seeds of those per-seed averages; an axis coupled with one its value does not
 determine (beta_schedule cosine and linear both at num_train_timesteps 100) gets one line per
 value of that partner. Sweeps: success and latency vs inference steps, one
-line per sampler and action horizon.
+line per sampler and action horizon (and timestep spacing: a column and a line split of their
+own where any point's spacing is not 'leading'; points without one, written before spacings were
+swept, count as 'leading').
 
 Writes OUT/report.csv, OUT/report.md and OUT/*.png (default OUT: DIR/report); prints the table.
 """
@@ -108,6 +110,9 @@ def _sweep_latency(run: dict, summary: dict, base: str,
   """latency_ms of the matching point of a sweep.json next to the run, if there is one."""
   setting = {k: summary.get(k, run.get("overrides", {}).get(k))
              for k in ("sampler", "num_inference_steps", "n_action")}
+  # Summaries and sweep points written before spacings existed ran with 'leading'.
+  spacing = str(summary.get("timestep_spacing") or run.get("overrides", {}).get(
+      "timestep_spacing") or "leading")
   dirs = []
   for key in ("eval_dir", "workdir"):
     if run.get(key):
@@ -122,7 +127,8 @@ def _sweep_latency(run: dict, summary: dict, base: str,
     except (OSError, ValueError):
       continue
     for p in points:
-      if all(v is not None and str(p.get(k)) == str(v) for k, v in setting.items()):
+      if (all(v is not None and str(p.get(k)) == str(v) for k, v in setting.items())
+          and str(p.get("timestep_spacing", "leading")) == spacing):
         return p.get("latency_ms")
   return None
 
@@ -321,18 +327,41 @@ def report_grid(grid_dir: str, out: str) -> str:
 
 
 # ============================================================================ sweeps
+SPACINGS = ("leading", "trailing", "linspace")  # dpjax.diffusion.TIMESTEP_SPACINGS (no jax here)
+
+
+def _spacing(point: dict) -> str:
+  """A sweep point's timestep spacing; points written before spacings were swept ran 'leading'."""
+  return str(point.get("timestep_spacing", "leading"))
+
+
+def shows_spacing(sweep: dict) -> bool:
+  """Whether a sweep's report names timestep spacings: only where a point's is not 'leading',
+  so a sweep of the reference spacing alone reads as it did before spacings were swept."""
+  return any(_spacing(p) != "leading" for p in sweep.get("points", []))
+
+
+def _spacing_order(spacing: str) -> tuple:
+  return (SPACINGS.index(spacing), "") if spacing in SPACINGS else (len(SPACINGS), spacing)
+
+
 def sweep_rows(sweep: dict) -> list[dict]:
   rows = []
+  spacing = shows_spacing(sweep)
   for p in sweep.get("points", []):
     s = p.get("summary", {})
     row = dict(setting={"sampler": p["sampler"], "num_inference_steps": p["num_inference_steps"],
                         "n_action": p["n_action"]})
+    if spacing:
+      row["setting"]["timestep_spacing"] = _spacing(p)
     for key, _, _ in METRICS:
       v = p.get("latency_ms") if key == "latency_ms" else s.get(key)
       row[key] = (None if v is None else float(v), None)
     row["mean_score"] = s.get("mean_score")
     rows.append(row)
-  return sorted(rows, key=lambda r: (r["setting"]["sampler"], r["setting"]["n_action"],
+  return sorted(rows, key=lambda r: (r["setting"]["sampler"],
+                                     _spacing_order(r["setting"].get("timestep_spacing", "")),
+                                     r["setting"]["n_action"],
                                      r["setting"]["num_inference_steps"]))
 
 
@@ -344,7 +373,8 @@ def report_sweep(sweep_dir: str, out: str) -> str:
   if not isinstance(sweep.get("points"), list):
     raise ReportError(f"{sweep_dir}/sweep.json has no 'points' list")
   rows = sweep_rows(sweep)
-  axes = ["sampler", "num_inference_steps", "n_action"]
+  spacing = shows_spacing(sweep)
+  axes = ["sampler", "num_inference_steps", "n_action"] + (["timestep_spacing"] if spacing else [])
   with open(os.path.join(out, "report.csv"), "w", newline="") as f:
     w = csv.writer(f)
     w.writerow(axes + [k for k, _, _ in METRICS] + ["mean_score"])
@@ -352,7 +382,8 @@ def report_sweep(sweep_dir: str, out: str) -> str:
       w.writerow([r["setting"][a] for a in axes]
                  + ["" if r[k][0] is None else repr(r[k][0]) for k, _, _ in METRICS]
                  + ["" if r["mean_score"] is None else repr(float(r["mean_score"]))])
-  cols = ["sampler", "steps", "n_action"] + [t for _, t, _ in METRICS]
+  cols = (["sampler", "steps", "n_action"] + (["spacing"] if spacing else [])
+          + [t for _, t, _ in METRICS])
   lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
   for r in rows:
     lines.append("| " + " | ".join([str(r["setting"][a]) for a in axes]
@@ -368,13 +399,15 @@ def report_sweep(sweep_dir: str, out: str) -> str:
     f.write("\n".join(md) + "\n")
   lines_by = {}
   for r in rows:
-    lines_by.setdefault((r["setting"]["sampler"], r["setting"]["n_action"]), []).append(r)
+    lines_by.setdefault((r["setting"]["sampler"], r["setting"].get("timestep_spacing"),
+                         r["setting"]["n_action"]), []).append(r)
   for key, ylabel, name in [("success_rate", "success rate", "success"),
                             ("latency_ms", "ms per action chunk (batch 1)", "latency")]:
     series = []
-    for (sampler, n), rs in lines_by.items():
+    for (sampler, sp, n), rs in lines_by.items():
       rs = [r for r in rs if r[key][0] is not None]
-      series.append((f"{sampler}, n_action={n}", [r["setting"]["num_inference_steps"] for r in rs],
+      label = f"{sampler}, n_action={n}" if sp is None else f"{sampler} {sp}, n_action={n}"
+      series.append((label, [r["setting"]["num_inference_steps"] for r in rs],
                      [r[key][0] for r in rs], None))
     plot_lines(os.path.join(out, f"{name}_vs_num_inference_steps.png"),
                f"{name} vs inference steps", "inference steps", ylabel, series)

@@ -1,7 +1,9 @@
-"""Evaluation-time sweeps of one trained checkpoint: sampler x inference steps x action horizon.
+"""Evaluation-time sweeps of one trained checkpoint: sampler x inference steps x action horizon
+x timestep spacing.
 
     python -m dpjax.sweep --checkpoint=runs/pusht --env=pusht --episodes=500 \\
-        --num_inference_steps=1,2,4,8,16,100 --samplers=ddim,ddpm --n_action=8 [--out=DIR]
+        --num_inference_steps=1,2,4,8,16,100 --samplers=ddim,ddpm --n_action=8 \\
+        [--timestep_spacings=leading,trailing] [--out=DIR]
 
 None of these settings shapes the network, so every point reuses the trained parameters; no
 retraining. Each point is one batched evaluation of all episodes (dpjax.eval.Evaluator) with the
@@ -12,26 +14,37 @@ one action chunk at batch 1, the median over a few calls after compilation (dpja
 Writes OUT/sweep.json (default OUT: CHECKPOINT/sweep)
     {"checkpoint", "step", "env", "episodes", "seed", "steps" (control steps per episode),
      "eta", "num_train_timesteps", "use_ema", "device",
-     "points": [{"sampler", "num_inference_steps", "n_action", "summary": {...},
-                 "latency_ms", "compile_s", "latency_compile_s"}]}
+     "points": [{"sampler", "num_inference_steps", "n_action", "timestep_spacing",
+                 "summary": {...}, "latency_ms", "compile_s", "latency_compile_s"}]}
 rewritten atomically after EACH point, so an interrupted sweep keeps what it measured, and a
 rerun with the same OUT skips the points already there (it refuses a file written for another
-checkpoint or checkpoint step, env, episode count, seed, episode length or device). Ends with
-a Markdown table.
+checkpoint or checkpoint step, env, episode count, seed, episode length or device; points of a
+sweep.json written before timestep spacings were swept have no "timestep_spacing" and count as
+'leading', which they ran with). Ends with a Markdown table.
 
-Samplers (dpjax.diffusion.sample, diffusers' 'leading' spacing with steps_offset 0: step ratio
-T // n, timesteps (n-1)*(T//n), ..., 0, where T = the checkpoint's num_train_timesteps; so the
-chain starts at (n-1)*(T//n) (T - T//n when n divides T), not T - 1 unless n == T, and n = 1 is
-a single denoiser call at t = 0 on pure noise):
+Timestep spacings (dpjax.diffusion.inference_timesteps, diffusers' `timestep_spacing` with
+steps_offset 0; T = the checkpoint's num_train_timesteps, n = the inference steps):
+  leading   (the reference's, the default) step ratio T // n, timesteps (n-1)*(T//n), ..., 0: the
+            chain starts at (n-1)*(T//n) (T - T//n when n divides T), not T - 1 unless n == T,
+            and n = 1 is a single denoiser call at t = 0 on pure noise.
+  trailing  round(arange(T, 0, -T/n)) - 1: starts at T - 1 (the pure-noise end) and ends at
+            T/n - 1 (rounded), from which the last step goes to clean; n = 1 is one call at
+            t = T - 1 (Lin et al. 2024: the spacing for few-step sampling).
+  linspace  round(linspace(0, T - 1, n)) reversed: from T - 1 down to 0 (n = 1 is [0]).
+Every step goes from its timestep to the next one of the sequence (to clean after the last).
+Samplers (dpjax.diffusion.sample):
   ddim  deterministic for eta = 0 (the checkpoint's eta is kept); any 1 <= n <= T.
   ddpm  with n < T this is strided ancestral DDPM as diffusers' DDPMScheduler does it: each step
-        jumps t -> t - T//n with the posterior q(x_prev | x_t, x0) of that jump (fixed_small
-        variance), not Ho et al.'s one-step chain. It is supported, not refused: the denoiser
-        is queried only at trained timesteps, but the injected noise is the coarse chain's, and
-        few-step DDPM is expected to degrade well before DDIM does. n == T is Ho et al.'s
-        sampler; n == 1 equals DDIM-1 exactly (no noise is added at t = 0).
-Refused (error, exit 1): n outside [1, T], unknown samplers, n_action that the policy's chunk
-cannot execute (n_action > horizon - n_obs + 1), and non-diffusion (BC) checkpoints.
+        jumps t -> the next timestep with the posterior q(x_prev | x_t, x0) of that jump
+        (fixed_small variance), not Ho et al.'s one-step chain. It is supported, not refused: the
+        denoiser is queried only at trained timesteps, but the injected noise is the coarse
+        chain's, and few-step DDPM is expected to degrade well before DDIM does. n == T is Ho et
+        al.'s sampler (for every spacing). n == 1 equals DDIM-1: exactly with 'leading' and
+        'linspace' (no noise is added at t = 0), to ~1e-10 with 'trailing' (the step from T - 1
+        to clean has zero variance, clamped at 1e-20).
+Refused (error, exit 1): n outside [1, T], unknown samplers or timestep spacings, n_action that
+the policy's chunk cannot execute (n_action > horizon - n_obs + 1), and non-diffusion (BC)
+checkpoints.
 """
 from __future__ import annotations
 
@@ -55,6 +68,8 @@ def define_flags():
   flags.DEFINE_list("num_inference_steps", [], "denoising steps to sweep (default: checkpoint's)")
   flags.DEFINE_list("samplers", [], "samplers to sweep: ddim, ddpm (default: checkpoint's)")
   flags.DEFINE_list("n_action", [], "executed actions per replan to sweep (default: checkpoint's)")
+  flags.DEFINE_list("timestep_spacings", [], "inference timestep spacings to sweep: leading, "
+                    "trailing, linspace (default: checkpoint's)")
   flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
   flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls per point")
   flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/sweep)")
@@ -65,11 +80,15 @@ class SweepError(ValueError):
 
 
 def point_key(p: dict) -> tuple:
-  return (p["sampler"], int(p["num_inference_steps"]), int(p["n_action"]))
+  """(sampler, steps, n_action, timestep_spacing); points written before spacings were swept
+  have no "timestep_spacing" and ran with 'leading'."""
+  return (p["sampler"], int(p["num_inference_steps"]), int(p["n_action"]),
+          p.get("timestep_spacing", "leading"))
 
 
-def plan(policy, steps, samplers, n_actions) -> list[tuple[str, int, int]]:
-  """The (sampler, steps, n_action) points, every one checked before any evaluation runs."""
+def plan(policy, steps, samplers, n_actions, spacings=()) -> list[tuple[str, int, int, str]]:
+  """The (sampler, steps, n_action, timestep_spacing) points, every one checked before any
+  evaluation runs. Empty lists mean the checkpoint's own value."""
   from dpjax import diffusion, policy as policy_lib
   if policy.kind != "diffusion":
     raise SweepError(f"the checkpoint holds a {policy.kind!r} policy: it has no sampler or "
@@ -78,6 +97,7 @@ def plan(policy, steps, samplers, n_actions) -> list[tuple[str, int, int]]:
   steps = [int(s) for s in (steps or [policy.num_inference_steps])]
   samplers = list(samplers or [policy.sampler])
   n_actions = [int(n) for n in (n_actions or [policy.chunk.n_action])]
+  spacings = list(spacings or [policy.timestep_spacing])
   for s in steps:
     if not 1 <= s <= total:
       raise SweepError(f"num_inference_steps={s} is not in [1, num_train_timesteps={total}] "
@@ -85,6 +105,10 @@ def plan(policy, steps, samplers, n_actions) -> list[tuple[str, int, int]]:
   for m in samplers:
     if m not in diffusion.METHODS:
       raise SweepError(f"unknown sampler {m!r}; use one of {list(diffusion.METHODS)}")
+  for sp in spacings:
+    if sp not in diffusion.TIMESTEP_SPACINGS:
+      raise SweepError(f"unknown timestep spacing {sp!r}; use one of "
+                       f"{list(diffusion.TIMESTEP_SPACINGS)}")
   c = policy.chunk
   for n in n_actions:
     try:
@@ -93,7 +117,7 @@ def plan(policy, steps, samplers, n_actions) -> list[tuple[str, int, int]]:
       raise SweepError(f"n_action={n} does not fit this checkpoint (n_obs={c.n_obs}, "
                        f"horizon={c.horizon}: n_action must be in [1, "
                        f"{c.horizon - c.n_obs + 1}]): {e}") from e
-  points = [(m, s, n) for m in samplers for n in n_actions for s in steps]
+  points = [(m, s, n, sp) for sp in spacings for m in samplers for n in n_actions for s in steps]
   if len(set(points)) != len(points):
     raise SweepError("repeated values in the sweep lists")
   return points
@@ -134,19 +158,19 @@ def _resume(path: str, header: dict) -> list[dict]:
 
 def sweep(checkpoint: str, env, episodes: int, steps, samplers, n_actions, seed: int,
           out: str, log=print, *, episode_steps: int | None = None, use_ema: bool = True,
-          latency_iters: int = 5) -> dict:
+          latency_iters: int = 5, timestep_spacings=()) -> dict:
   """Run (or resume) a sweep; returns the sweep.json content. See the module docstring.
 
-  `env` is a registered env name ('' = the training dataset's env); `steps`, `samplers` and
-  `n_actions` are lists (empty = the checkpoint's own value); `episode_steps` caps each episode's
-  control steps (None = the env's cap).
+  `env` is a registered env name ('' = the training dataset's env); `steps`, `samplers`,
+  `n_actions` and `timestep_spacings` are lists (empty = the checkpoint's own value);
+  `episode_steps` caps each episode's control steps (None = the env's cap).
   """
   import jax
   import envs
   from dpjax import checkpoint as ckpt_lib, latency, policy as policy_lib, rollout as rollout_lib
   from dpjax.eval import Evaluator, make_env
   policy, params, meta = policy_lib.load(checkpoint, use_ema=use_ema)
-  points = plan(policy, steps, samplers, n_actions)
+  points = plan(policy, steps, samplers, n_actions, timestep_spacings)
   env_name = env or meta.get("dataset_meta", {}).get("env") or meta["config"].get("eval_env")
   if not env_name:
     raise SweepError("cannot tell which env to use: pass --env")
@@ -163,20 +187,22 @@ def sweep(checkpoint: str, env, episodes: int, steps, samplers, n_actions, seed:
   done = _resume(path, header)
   have = {point_key(p) for p in done}
   result = dict(header, points=done)
-  for sampler, k, n in points:
-    name = f"{sampler} steps={k} n_action={n}"
-    if (sampler, k, n) in have:
+  for sampler, k, n, spacing in points:
+    # The spacing is named only where it is not the reference's (log lines read as before).
+    name = f"{sampler} steps={k} n_action={n}" + (
+        f" spacing={spacing}" if spacing != "leading" else "")
+    if (sampler, k, n, spacing) in have:
       log(f"skip {name}: already in {path}")
       continue
-    pol = policy_lib.with_n_action(policy.with_sampler(sampler, k, policy.eta), n)
+    pol = policy_lib.with_n_action(policy.with_sampler(sampler, k, policy.eta, spacing), n)
     ev = Evaluator(env_obj, pol, episodes, n_steps, seed)
     res, elapsed = ev.run_full(params)
     summary = rollout_lib.summarize(res)
-    summary.update(sampler=sampler, num_inference_steps=k, n_action=n, run_s=elapsed,
-                   compile_s=ev.compile_s)
+    summary.update(sampler=sampler, num_inference_steps=k, n_action=n,
+                   timestep_spacing=spacing, run_s=elapsed, compile_s=ev.compile_s)
     lat = latency.chunk_latency(pol, params, latency_iters, seed)
-    point = dict(sampler=sampler, num_inference_steps=k, n_action=n, summary=summary,
-                 latency_ms=lat["latency_ms"], compile_s=ev.compile_s,
+    point = dict(sampler=sampler, num_inference_steps=k, n_action=n, timestep_spacing=spacing,
+                 summary=summary, latency_ms=lat["latency_ms"], compile_s=ev.compile_s,
                  latency_compile_s=lat["latency_compile_s"])
     result["points"].append(point)
     write_json_atomic(path, result)
@@ -187,13 +213,17 @@ def sweep(checkpoint: str, env, episodes: int, steps, samplers, n_actions, seed:
 
 
 def format_table(points: list[dict]) -> str:
-  """A Markdown table, one row per point."""
-  cols = [("sampler", "sampler"), ("num_inference_steps", "steps"), ("n_action", "n_action"),
-          ("success_rate", "success"), ("mean_max_coverage", "mean max coverage"),
-          ("mean_score", "mean max score"), ("smoothness", "smoothness"),
-          ("latency_ms", "chunk ms"), ("run_s", "eval s"), ("compile_s", "compile s")]
+  """A Markdown table, one row per point (a spacing column where any point is not 'leading')."""
+  spacings = {point_key(p)[3] for p in points}
+  cols = [("sampler", "sampler"), ("num_inference_steps", "steps"), ("n_action", "n_action")]
+  if spacings - {"leading"}:
+    cols.append(("timestep_spacing", "spacing"))
+  cols += [("success_rate", "success"), ("mean_max_coverage", "mean max coverage"),
+           ("mean_score", "mean max score"), ("smoothness", "smoothness"),
+           ("latency_ms", "chunk ms"), ("run_s", "eval s"), ("compile_s", "compile s")]
   rows = [dict(p["summary"], **{k: p[k] for k in ("sampler", "num_inference_steps", "n_action",
-                                                  "latency_ms")}) for p in points]
+                                                  "latency_ms")},
+               timestep_spacing=point_key(p)[3]) for p in points]
   from dpjax import tables
   return tables.markdown(rows, cols, drop_empty=True)
 
@@ -222,7 +252,7 @@ def main(argv):
               _ints(FLAGS.n_action, "n_action"))
     result = sweep(FLAGS.checkpoint, FLAGS.env, FLAGS.episodes, *wanted, FLAGS.seed, out,
                    episode_steps=FLAGS.steps or None, use_ema=not FLAGS.no_ema,
-                   latency_iters=FLAGS.latency_iters)
+                   latency_iters=FLAGS.latency_iters, timestep_spacings=FLAGS.timestep_spacings)
   except (ValueError, checkpoint.CheckpointError) as e:
     print(f"error: {e}", file=sys.stderr)
     sys.exit(1)

@@ -23,7 +23,7 @@ from conftest import ROOT, tiny_config
 TOY = "_sweep_toy"
 T_TRAIN = 8          # num_train_timesteps of the tiny checkpoint
 PNG = b"\x89PNG\r\n\x1a\n"
-NOT_METRICS = {"run_s", "compile_s", "seconds", "sampler"}
+NOT_METRICS = {"run_s", "compile_s", "seconds", "sampler", "timestep_spacing"}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -88,14 +88,13 @@ def _quiet(*a, **k):
   pass
 
 
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory):
-  """A tiny untrained diffusion checkpoint (what a sweep does is independent of training)."""
+def _make_ckpt(workdir, drop_config_keys=()):
+  """A tiny untrained diffusion checkpoint in `workdir`; its stored config lacks
+  `drop_config_keys` (a checkpoint saved before those fields existed)."""
   import jax
   from dpjax import checkpoint, policy as policy_lib, state as state_lib
   from dpjax.data.normalize import Normalizer
   _register_toy()
-  workdir = str(tmp_path_factory.mktemp("sweep") / "run")
   cfg = tiny_config(workdir=workdir, obs_keys=("state",), n_obs=2, n_action=4, horizon=8,
                     down_dims=(8, 16), step_embed_dim=8, n_groups=4, kernel_size=3,
                     num_train_timesteps=T_TRAIN, num_inference_steps=2, sampler="ddim")
@@ -108,12 +107,19 @@ def ckpt(tmp_path_factory):
   fill = lambda a: (rng.normal(0.0, 0.3, a.shape) if np.issubdtype(a.dtype, np.floating)
                     else np.zeros(a.shape)).astype(a.dtype)
   state = jax.tree.map(fill, abstract)
-  meta = dict(config=cfg.to_dict(), normalizer=norm.to_dict(), obs_dim=2, action_dim=2,
+  config = {k: v for k, v in cfg.to_dict().items() if k not in drop_config_keys}
+  meta = dict(config=config, normalizer=norm.to_dict(), obs_dim=2, action_dim=2,
               dataset_meta={"env": TOY})
   ck = checkpoint.Checkpointer(workdir)
   ck.save(0, state, meta)
   ck.close()
   return workdir
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory):
+  """A tiny untrained diffusion checkpoint (what a sweep does is independent of training)."""
+  return _make_ckpt(str(tmp_path_factory.mktemp("sweep") / "run"))
 
 
 def _metrics(summary):
@@ -124,9 +130,16 @@ def test_sweep_plan_is_the_product_of_the_lists(ckpt):
   from dpjax import policy as policy_lib, sweep as sweep_lib
   policy, _, _ = policy_lib.load(ckpt)
   points = sweep_lib.plan(policy, [1, 8], ["ddim", "ddpm"], [2, 4])
-  assert sorted(points) == sorted((m, k, n) for m in ("ddim", "ddpm") for k in (1, 8)
+  assert sorted(points) == sorted((m, k, n, "leading") for m in ("ddim", "ddpm") for k in (1, 8)
                                   for n in (2, 4))
-  assert sweep_lib.plan(policy, [], [], []) == [("ddim", 2, 4)]  # the checkpoint's own setting
+  # the checkpoint's own setting
+  assert sweep_lib.plan(policy, [], [], []) == [("ddim", 2, 4, "leading")]
+  points = sweep_lib.plan(policy, [1, 2], ["ddim"], [], ["leading", "trailing"])
+  assert points == [("ddim", k, 4, sp) for sp in ("leading", "trailing") for k in (1, 2)]
+  with pytest.raises(sweep_lib.SweepError, match=r"unknown timestep spacing 'uniform'.*trailing"):
+    sweep_lib.plan(policy, [1], ["ddim"], [4], ["leading", "uniform"])
+  with pytest.raises(sweep_lib.SweepError, match="repeated"):
+    sweep_lib.plan(policy, [1], ["ddim"], [4], ["trailing", "trailing"])
 
 
 def test_sweep_paired_points_resume_and_skip(ckpt, tmp_path):
@@ -161,12 +174,14 @@ def test_sweep_paired_points_resume_and_skip(ckpt, tmp_path):
     on_disk2 = json.load(f)
   assert on_disk2["points"][:2] == on_disk["points"]
   by = {sweep_lib.point_key(p): p for p in on_disk2["points"]}
-  assert sorted(by) == sorted((m, k, 4) for m in ("ddim", "ddpm") for k in (1, T_TRAIN))
+  assert sorted(by) == sorted((m, k, 4, "leading") for m in ("ddim", "ddpm")
+                              for k in (1, T_TRAIN))
   # With all T steps DDPM injects noise that DDIM (eta = 0) does not: the sampler was applied.
-  assert (_metrics(by[("ddim", T_TRAIN, 4)]["summary"])
-          != _metrics(by[("ddpm", T_TRAIN, 4)]["summary"]))
+  assert (_metrics(by[("ddim", T_TRAIN, 4, "leading")]["summary"])
+          != _metrics(by[("ddpm", T_TRAIN, 4, "leading")]["summary"]))
   table = sweep_lib.format_table(second["points"])
   assert table.count("\n") == 1 + 4 and f"| ddpm | {T_TRAIN} | 4 |" in table
+  assert "spacing" not in table  # all 'leading': the table reads as before spacings were swept
 
   # The same request again runs nothing and leaves the file as it was.
   logs = []
@@ -195,6 +210,80 @@ def test_sweep_refuses_bad_settings_before_evaluating(ckpt, tmp_path, steps, sam
   assert not (out / "sweep.json").exists()
 
 
+def test_policy_timestep_spacing_reaches_the_sampler(ckpt):
+  import jax
+  import jax.numpy as jnp
+  from dpjax import diffusion, policy as policy_lib
+  trailing, params, _ = policy_lib.load(ckpt, num_inference_steps=1, timestep_spacing="trailing")
+  assert trailing.timestep_spacing == "trailing"
+  leading = trailing.with_sampler("ddim", 1, 0.0, timestep_spacing="leading")
+  assert leading.timestep_spacing == "leading"
+  assert trailing.with_sampler("ddpm", 2).timestep_spacing == "trailing"  # None: keeps its own
+  cond = jnp.asarray(np.random.default_rng(0).normal(size=(3, 2 * 2)), jnp.float32)
+  key = jax.random.PRNGKey(5)
+  chunk_t = np.asarray(jax.jit(trailing.predict_chunk)(params, cond, key))
+  chunk_l = np.asarray(jax.jit(leading.predict_chunk)(params, cond, key))
+  denoise = lambda x, t: trailing.apply_net(params, x, t, cond).astype(jnp.float32)
+  direct = jax.jit(lambda k: diffusion.sample(
+      denoise, trailing.schedule, k, (3, 8, 2), num_inference_steps=1,
+      timestep_spacing="trailing"))(key)
+  np.testing.assert_allclose(chunk_t, np.asarray(direct), rtol=1e-6, atol=1e-6)
+  # One step at t = T - 1 vs one at t = 0: different denoiser calls, different chunks.
+  assert np.max(np.abs(chunk_t - chunk_l)) > 1e-3
+  with pytest.raises(ValueError, match=r"unknown timestep_spacing 'uniform'.*'trailing'"):
+    trailing.with_sampler("ddim", 1, timestep_spacing="uniform")
+  with pytest.raises(ValueError, match="unknown timestep_spacing"):
+    policy_lib.load(ckpt, timestep_spacing="Trailing")
+
+
+def test_checkpoint_saved_before_timestep_spacing_loads_as_leading(tmp_path):
+  from dpjax import checkpoint, config as config_lib, policy as policy_lib, sweep as sweep_lib
+  old = _make_ckpt(str(tmp_path / "old"), drop_config_keys=("timestep_spacing",))
+  _, meta = checkpoint.read_meta(old)
+  assert "timestep_spacing" not in meta["config"]
+  assert config_lib.TrainConfig.from_dict(meta["config"]).timestep_spacing == "leading"
+  policy, _, _ = policy_lib.load(old)
+  assert policy.timestep_spacing == "leading"
+  assert sweep_lib.plan(policy, [], [], []) == [("ddim", 2, 4, "leading")]
+  policy, _, _ = policy_lib.load(old, timestep_spacing="linspace")  # a runtime override
+  assert policy.timestep_spacing == "linspace"
+
+
+def test_sweep_cli_timestep_spacings_resume_a_sweep_json_written_before_them(ckpt, tmp_path):
+  """A sweep.json whose points have no timestep_spacing (written before spacings were swept)
+  counts them as 'leading': the CLI with --timestep_spacings=leading,trailing skips that point
+  and measures only the trailing one, on the same episodes."""
+  from dpjax import sweep as sweep_lib
+  out = str(tmp_path / "sw")
+  sweep_lib.sweep(ckpt, TOY, 8, [1], ["ddim"], [4], 7, out, log=_quiet, latency_iters=1)
+  path = os.path.join(out, "sweep.json")
+  with open(path) as f:
+    old = json.load(f)
+  for p in old["points"]:
+    del p["timestep_spacing"], p["summary"]["timestep_spacing"]
+  with open(path, "w") as f:
+    json.dump(old, f)
+  r = subprocess.run([sys.executable, "-c", LAUNCH, "dpjax.sweep", f"--checkpoint={ckpt}",
+                      f"--env={TOY}", "--episodes=8", "--seed=7", "--num_inference_steps=1",
+                      "--samplers=ddim", "--n_action=4", "--timestep_spacings=leading,trailing",
+                      "--latency_iters=1", f"--out={out}"], cwd=ROOT, capture_output=True,
+                     text=True, timeout=300,
+                     env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"))
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "skip ddim steps=1 n_action=4: already in" in r.stdout
+  assert "eval ddim steps=1 n_action=4 spacing=trailing:" in r.stdout
+  with open(path) as f:
+    new = json.load(f)
+  assert new["points"][0] == old["points"][0]  # kept as it was
+  by = {sweep_lib.point_key(p): p for p in new["points"]}
+  assert sorted(by) == [("ddim", 1, 4, "leading"), ("ddim", 1, 4, "trailing")]
+  assert by[("ddim", 1, 4, "trailing")]["summary"]["timestep_spacing"] == "trailing"
+  # One step at t = T - 1 instead of t = 0 moves the untrained policy's actions.
+  assert (_metrics(by[("ddim", 1, 4, "leading")]["summary"])
+          != _metrics(by[("ddim", 1, 4, "trailing")]["summary"]))
+  assert "| ddim | 1 | 4 | trailing |" in r.stdout and "| ddim | 1 | 4 | leading |" in r.stdout
+
+
 def test_sweep_cli_error_and_exit_code(ckpt, tmp_path):
   r = subprocess.run([sys.executable, "-m", "dpjax.sweep", f"--checkpoint={ckpt}",
                       f"--env={TOY}", "--num_inference_steps=2,100", f"--out={tmp_path}"],
@@ -214,12 +303,15 @@ LAUNCH = ("import sys; sys.path.insert(0, 'tests'); import test_sweep_report as 
 def test_eval_cli_reports_chunk_latency(ckpt, tmp_path):
   r = subprocess.run([sys.executable, "-c", LAUNCH, "dpjax.eval", f"--checkpoint={ckpt}",
                       "--episodes=4", "--strip_episodes=0", "--latency_iters=2",
-                      f"--out={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                      "--timestep_spacing=trailing", f"--out={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=300,
                      env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"))
   assert r.returncode == 0, r.stderr[-3000:]
   with open(tmp_path / "eval.json") as f:
     summary = json.load(f)["summary"]
   assert summary["env"] == TOY and summary["n_episodes"] == 4
+  # The policy info: the checkpoint's sampler and steps, the spacing the flag chose.
+  assert (summary["sampler"], summary["num_inference_steps"], summary["timestep_spacing"]) == (
+      "ddim", 2, "trailing")
   assert math.isfinite(summary["latency_ms"]) and 0 < summary["latency_ms"] < 10_000
   assert "chunk ms" in r.stdout
 
@@ -378,6 +470,60 @@ def test_sweep_report_table_csv_and_plots(tmp_path):
   for name in ("success_vs_num_inference_steps.png", "latency_vs_num_inference_steps.png"):
     with open(os.path.join(out, name), "rb") as f:
       assert f.read(8) == PNG
+  # Points without a timestep_spacing (all 'leading'): no spacing column anywhere.
+  assert "spacing" not in table and "spacing" not in md and "timestep_spacing" not in rows[0]
+
+
+def test_sweep_report_splits_by_timestep_spacing(tmp_path, monkeypatch):
+  from dpjax import diffusion, report
+  assert report.SPACINGS == diffusion.TIMESTEP_SPACINGS
+  sweep_dir = _make_sweep(str(tmp_path / "sweep"))
+  with open(os.path.join(sweep_dir, "sweep.json")) as f:
+    sw = json.load(f)
+  # The ddim points again with 'trailing' (better at 1 step); the old ones have no spacing key.
+  for p, succ in zip([p for p in sw["points"] if p["sampler"] == "ddim"], [0.4, 0.55, 0.6]):
+    sw["points"].append(dict(p, timestep_spacing="trailing",
+                             summary=dict(p["summary"], success_rate=succ)))
+  _write_json(os.path.join(sweep_dir, "sweep.json"), sw)
+  plots = {}
+  monkeypatch.setattr(report, "plot_lines",
+                      lambda path, title, xl, yl, series: plots.update({os.path.basename(path):
+                                                                        series}))
+  out = str(tmp_path / "rep")
+  table = report.report(sweep_dir, out)
+  assert table.splitlines()[0].startswith("| sampler | steps | n_action | spacing | success |")
+  assert table.count("\n") == 1 + 9
+  assert "| ddim | 1 | 8 | leading | 0.100 |" in table
+  assert "| ddim | 1 | 8 | trailing | 0.400 |" in table
+  with open(os.path.join(out, "report.csv")) as f:
+    rows = list(csv.DictReader(f))
+  assert [(r["sampler"], r["timestep_spacing"], r["num_inference_steps"]) for r in rows][:6] == [
+      ("ddim", "leading", "1"), ("ddim", "leading", "4"), ("ddim", "leading", "16"),
+      ("ddim", "trailing", "1"), ("ddim", "trailing", "4"), ("ddim", "trailing", "16")]
+  series = {label: (xs, ys) for label, xs, ys, _ in plots["success_vs_num_inference_steps.png"]}
+  assert series == {"ddim leading, n_action=8": ([1, 4, 16], [0.1, 0.5, 0.6]),
+                    "ddim trailing, n_action=8": ([1, 4, 16], [0.4, 0.55, 0.6]),
+                    "ddpm leading, n_action=8": ([1, 4, 16], [0.0, 0.2, 0.7])}
+  with open(os.path.join(out, "report.md")) as f:
+    md = f.read()
+  assert ("- best success (highest): sampler=ddpm, num_inference_steps=16, n_action=8, "
+          "timestep_spacing=leading: 0.700") in md
+
+
+def test_grid_latency_from_a_sweep_matches_the_timestep_spacing(tmp_path):
+  from dpjax import report
+  sweep_dir = tmp_path / "run" / "sweep"
+  _write_json(str(sweep_dir / "sweep.json"), {"points": [
+      dict(sampler="ddim", num_inference_steps=2, n_action=4, latency_ms=1.0),  # old: leading
+      dict(sampler="ddim", num_inference_steps=2, n_action=4, timestep_spacing="trailing",
+           latency_ms=2.0)]})
+  run = dict(workdir=str(tmp_path / "run"), overrides={})
+  summary = dict(sampler="ddim", num_inference_steps=2, n_action=4)
+  assert report._sweep_latency(run, summary, str(tmp_path)) == 1.0
+  assert report._sweep_latency(run, dict(summary, timestep_spacing="trailing"),
+                               str(tmp_path)) == 2.0
+  assert report._sweep_latency(dict(run, overrides={"timestep_spacing": "linspace"}), summary,
+                               str(tmp_path)) is None
 
 
 def test_report_cli(tmp_path):
