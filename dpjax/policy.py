@@ -229,9 +229,7 @@ class DiffusionPolicy(ChunkPolicy):
     if not 1 <= self.num_inference_steps <= schedule.num_train_timesteps:
       raise ValueError(f"num_inference_steps={num_inference_steps} must be in "
                        f"[1, num_train_timesteps={schedule.num_train_timesteps}]")
-    if self.timestep_spacing not in diffusion.TIMESTEP_SPACINGS:
-      raise ValueError(f"unknown timestep_spacing {timestep_spacing!r}; use one of "
-                       f"{', '.join(map(repr, diffusion.TIMESTEP_SPACINGS))}")
+    diffusion.check_timestep_spacing(timestep_spacing)
 
   def with_sampler(self, sampler: str, num_inference_steps: int, eta: float = 0.0,
                    timestep_spacing: str | None = None):

@@ -128,7 +128,7 @@ def _sweep_latency(run: dict, summary: dict, base: str,
       continue
     for p in points:
       if (all(v is not None and str(p.get(k)) == str(v) for k, v in setting.items())
-          and str(p.get("timestep_spacing", "leading")) == spacing):
+          and _spacing(p) == spacing):
         return p.get("latency_ms")
   return None
 

@@ -22,6 +22,10 @@ snap() { tar -C /tmp -cf $OUT/res.tmp res 2>/dev/null && mv $OUT/res.tmp $OUT/re
 snapper=$!
 nvidia-smi --query-gpu=name,memory.total --format=csv > $R/gpu.txt 2>&1
 python -c "import jax, jaxlib; print(jax.__version__, jaxlib.__version__, jax.devices())" > $R/versions.txt 2>&1
+xla_check() {  # does this jaxlib take the XLA:CPU option of dpjax/xla_cpu.py?
+  python -c "import jax, jax.numpy as jnp; x = jax.device_put(jnp.ones(2), jax.devices('cpu')[0]); print(jax.jit(lambda x: x + 1, compiler_options={'xla_cpu_use_fusion_emitters': False})(x))" > $R/xla_cpu_check.txt 2>&1
+  echo "rc=$?" >> $R/xla_cpu_check.txt
+}
 savegrid() {
   mkdir -p $R/grid
   python -m launch.grid status grids/pusht_horizons_short > $R/grid/status.txt 2>&1
@@ -36,8 +40,7 @@ grid() {
   kill $sg; savegrid
 }
 if [ $mode = a ]; then
-  python -c "import jax, jax.numpy as jnp; x = jax.device_put(jnp.ones(2), jax.devices('cpu')[0]); print(jax.jit(lambda x: x + 1, compiler_options={'xla_cpu_use_fusion_emitters': False})(x))" > $R/xla_cpu_check.txt 2>&1
-  echo "rc=$?" >> $R/xla_cpu_check.txt
+  xla_check
   gpid=""; [ "${GRID:-1}" = 1 ] && { grid $T & gpid=$!; }
   # the MPC demos come back as soon as they exist, so a cut call still saves the collection
   ( until [ -f runs/hand_reorient/demos/meta.json ]; do sleep 5; done; sleep 3; cp -r runs/hand_reorient/demos $R/reorient_demos ) &
@@ -50,8 +53,7 @@ else
   # MODE=s: within BUDGET seconds of the start: the jaxlib check, the one-GPU scaling rows, then
   # the reorientation MPC demos with whatever time is left
   left() { echo $(( ${BUDGET:-330} - SECONDS - 12 )); }
-  python -c "import jax, jax.numpy as jnp; x = jax.device_put(jnp.ones(2), jax.devices('cpu')[0]); print(jax.jit(lambda x: x + 1, compiler_options={'xla_cpu_use_fusion_emitters': False})(x))" > $R/xla_cpu_check.txt 2>&1
-  echo "rc=$?" >> $R/xla_cpu_check.txt
+  xla_check
   mkdir -p $R/scaling/image
   t=$(left); [ $t -gt 120 ] && t=120
   [ $t -gt 20 ] && timeout -k 10 $t python -m launch.scaling --flagfile=experiments/pusht_state.flags --dataset=data/pusht_200 --devices=1 --per_device_batch=256 --scaling_steps=1000 --out=/tmp/sc_state > $R/scaling/state.log 2>&1

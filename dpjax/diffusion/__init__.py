@@ -3,6 +3,7 @@
 from dpjax.diffusion.samplers import (
     METHODS,
     TIMESTEP_SPACINGS,
+    check_timestep_spacing,
     ddim_step,
     ddpm_step,
     inference_timesteps,
@@ -30,6 +31,7 @@ __all__ = [
     "NoiseSchedule",
     "add_noise",
     "alpha_cumprod_at",
+    "check_timestep_spacing",
     "log_alpha_cumprod_at",
     "ddim_step",
     "ddpm_step",

@@ -61,7 +61,8 @@ def _check_counts(num_train_timesteps, num_inference_steps) -> None:
         )
 
 
-def _check_spacing(spacing) -> None:
+def check_timestep_spacing(spacing) -> None:
+    """ValueError naming the choices unless ``spacing`` is one of ``TIMESTEP_SPACINGS``."""
     if spacing not in TIMESTEP_SPACINGS:
         raise ValueError(
             f"unknown timestep_spacing {spacing!r}; expected one of {TIMESTEP_SPACINGS}"
@@ -88,7 +89,7 @@ def inference_timesteps(
         for an unknown spacing.
     """
     _check_counts(num_train_timesteps, num_inference_steps)
-    _check_spacing(spacing)
+    check_timestep_spacing(spacing)
     T, n = num_train_timesteps, num_inference_steps
     if spacing == "leading":
         ts = (np.arange(n, dtype=np.int64) * (T // n))[::-1]
