@@ -13,11 +13,11 @@ Grids: runs are grouped by every axis except `seed`; each group's row holds mean
 seeds of success_rate, mean_max_coverage, smoothness and the batch-1 chunk latency (latency_ms
 from the run's eval summary, else from a sweep.json beside the run for the same sampler / steps /
 n_action / timestep spacing, else none). std is the SAMPLE standard deviation over seeds (ddof=1,
-the spread a new seed would show); with one seed it is undefined and left empty. A run without results is listed
-as missing (with the reason) and counts in no mean, so a group's `n_seeds` says what its mean
-rests on. "Best setting" takes the highest success / coverage and the lowest smoothness (mean
-squared change between consecutive actions: lower is smoother) and latency; ties go to the first
-group in table order.
+the spread a new seed would show); with one seed it is undefined and left empty. A run without
+results is listed as missing (with the reason) and counts in no mean, so a group's `n_seeds` says
+what its mean rests on. "Best setting" takes the highest success / coverage and the lowest
+smoothness (mean squared change between consecutive actions: lower is smoother) and latency; ties
+go to the first group in table order.
 Plots (matplotlib, extra `dpjax[plots]`): success vs each swept axis among num_inference_steps,
 n_action, n_obs and num_train_timesteps, averaged over the other axes per seed, with error bars
 = std over seeds of those per-seed averages; an axis coupled with one its value does not

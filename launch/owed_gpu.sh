@@ -23,7 +23,7 @@ snapper=$!
 nvidia-smi --query-gpu=name,memory.total --format=csv > $R/gpu.txt 2>&1
 python -c "import jax, jaxlib; print(jax.__version__, jaxlib.__version__, jax.devices())" > $R/versions.txt 2>&1
 xla_check() {  # does this jaxlib take the XLA:CPU option of dpjax/xla_cpu.py?
-  python -c "import jax, jax.numpy as jnp; x = jax.device_put(jnp.ones(2), jax.devices('cpu')[0]); print(jax.jit(lambda x: x + 1, compiler_options={'xla_cpu_use_fusion_emitters': False})(x))" > $R/xla_cpu_check.txt 2>&1
+  python -c "import jax, jax.numpy as jnp; from dpjax import xla_cpu; x = jax.device_put(jnp.ones(2), jax.devices('cpu')[0]); print(xla_cpu.OPTIONS, jax.jit(lambda x: x + 1, compiler_options=xla_cpu.OPTIONS)(x))" > $R/xla_cpu_check.txt 2>&1
   echo "rc=$?" >> $R/xla_cpu_check.txt
 }
 savegrid() {
