@@ -117,6 +117,59 @@ class TrainConfig:
   def replace(self, **kw) -> "TrainConfig":
     return dataclasses.replace(self, **kw)
 
+  def check(self) -> "TrainConfig":
+    """Raise ValueError naming the flag for a value no run can use; returns self.
+
+    Covers the chunking, the optimiser and the training loop. The network and sampler check
+    their own arguments where they are built (`dpjax.nets`, `dpjax.diffusion`), so those
+    messages stay in one place; this runs before any data is read, so a bad flag costs nothing.
+    """
+    check_chunking(self.n_obs, self.n_action, self.horizon)
+    for name, low in _INT_RANGES:
+      v = getattr(self, name)
+      if isinstance(v, bool) or not isinstance(v, int) or v < low:
+        raise ValueError(f"--{name}={v!r} must be an integer >= {low}")
+    for name, (ok, what) in _FLOAT_RANGES.items():
+      v = getattr(self, name)
+      if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
+        raise ValueError(f"--{name}={v!r} must be {what}")
+    return self
+
+
+def check_chunking(n_obs: int, n_action: int, horizon: int) -> None:
+  """The reference's To / Ta / horizon relation: the executed actions fit in the chunk."""
+  for name, v in (("n_obs", n_obs), ("n_action", n_action), ("horizon", horizon)):
+    if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+      raise ValueError(f"--{name}={v!r} must be an integer >= 1")
+  if n_obs - 1 + n_action > horizon:
+    raise ValueError(
+        f"horizon {horizon} is too short: executing n_action={n_action} actions after "
+        f"n_obs={n_obs} observation steps needs horizon >= n_obs - 1 + n_action = "
+        f"{n_obs - 1 + n_action}")
+
+
+# (field, least value) of the integer loop settings; 0 means "off" where the field says so.
+_INT_RANGES = (
+    ("batch_size", 1), ("num_steps", 1), ("log_every", 1), ("ckpt_every", 1), ("keep_ckpts", 1),
+    ("val_batches", 1), ("eval_episodes", 1), ("warmup_steps", 0), ("val_every", 0),
+    ("eval_every", 0), ("eval_steps", 0), ("max_train_episodes", 0), ("num_devices", 0),
+)
+_INF = float("inf")
+_FLOAT_RANGES = {  # field: (test, what the message asks for); NaN fails every test
+    "lr": (lambda v: 0 < v < _INF, "a finite number > 0"),
+    "b1": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "b2": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "weight_decay": (lambda v: 0 <= v < _INF, "a finite number >= 0"),
+    "grad_clip_norm": (lambda v: 0 <= v < _INF, "a finite number >= 0 (0 disables clipping)"),
+    "ema_power": (lambda v: 0 < v < _INF, "a finite number > 0"),
+    "ema_max_decay": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "ema_decay": (lambda v: 0 <= v <= 1, "in [0, 1]"),
+    "val_ratio": (lambda v: 0 <= v < 1, "in [0, 1)"),
+    "encoder_lr_scale": (lambda v: 0 <= v < _INF, "a finite number >= 0 (0 freezes the encoder)"),
+    "eta": (lambda v: 0 <= v <= 1, "in [0, 1] (0 = deterministic DDIM)"),
+    "time_limit": (lambda v: 0 <= v < _INF, "a finite number >= 0 (0 = none)"),
+}
+
 
 # Flags that a run may change without invalidating a checkpoint (they do not shape the state).
 RUNTIME_KEYS = frozenset({

@@ -35,6 +35,7 @@ def run(log=print) -> list[dict]:
   import jax
   from dpjax import collect as collect_lib, eval as eval_lib, policy as policy_lib
   from dpjax import rollout as rollout_lib
+  base = config_lib.config_from_flags().check()  # bad training flags fail before collecting
   root = os.path.abspath(_ROOT.value)
   os.makedirs(root, exist_ok=True)
   t_start = time.time()
@@ -50,7 +51,6 @@ def run(log=print) -> list[dict]:
     log(f"[1/4] using demos in {dataset}")
 
   # ------------------------------------------------------------------ 2. training
-  base = config_lib.config_from_flags()
   rows, evaluators = [], {}
   for i, kind in enumerate(_POLICIES.value):
     workdir = os.path.join(root, kind)

@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from dpjax import diffusion
+from dpjax import config as config_lib, diffusion
 from dpjax.data.normalize import Normalizer
 
 
@@ -41,13 +41,7 @@ class ChunkConfig:
   horizon: int = 16        # actions predicted per chunk (reference: 16)
 
   def __post_init__(self):
-    if self.n_obs < 1 or self.n_action < 1:
-      raise ValueError(f"n_obs ({self.n_obs}) and n_action ({self.n_action}) must be >= 1")
-    if self.n_obs - 1 + self.n_action > self.horizon:
-      raise ValueError(
-          f"horizon {self.horizon} is too short: executing n_action={self.n_action} actions after "
-          f"n_obs={self.n_obs} observation steps needs horizon >= n_obs - 1 + n_action = "
-          f"{self.n_obs - 1 + self.n_action}")
+    config_lib.check_chunking(self.n_obs, self.n_action, self.horizon)
 
 
 def is_image_key(key: str) -> bool:
@@ -366,7 +360,7 @@ def load(checkpoint_dir: str, use_ema: bool = True, step: int | None = None, **o
   sampler='ddpm', num_inference_steps=100, timestep_spacing='trailing'. A checkpoint saved before
   a config field existed loads with that field's default (timestep_spacing: 'leading').
   """
-  from dpjax import checkpoint, config as config_lib, state as state_lib
+  from dpjax import checkpoint, state as state_lib
   step, meta = checkpoint.read_meta(checkpoint_dir, step)
   cfg = config_lib.TrainConfig.from_dict(meta["config"])
   bad = sorted(set(overrides) - config_lib.RUNTIME_KEYS)

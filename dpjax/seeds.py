@@ -37,6 +37,7 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   from dpjax.train import TrainingError, _StopRequest, load_training_data
 
   # ============================================================================ setup
+  cfg.check()
   seeds = [int(s) for s in cfg.seeds]
   if len(set(seeds)) != len(seeds):
     raise ValueError(f"--seeds has duplicates: {seeds}")

@@ -75,6 +75,7 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
   from dpjax.data.normalize import Normalizer
 
   # ============================================================================ setup
+  cfg.check()
   if not cfg.workdir:
     raise ValueError("--workdir is required (the run directory for checkpoints and metrics)")
   if not cfg.dataset:

@@ -556,11 +556,10 @@ def _trainer_rejects(cfg) -> str | None:
   try:
     normalizer = Normalizer.fit({"obs": zeros, "action": zeros},
                                 {"obs": cfg.obs_norm, "action": "limits"})
+    cfg.check()
     policy_lib.make_policy(cfg, normalizer, 1, 1)
   except ValueError as e:
     return str(e)
-  if cfg.num_steps < 1:
-    return f"--num_steps={cfg.num_steps} must be >= 1"
   return None
 
 

@@ -159,7 +159,7 @@ print('processes', jax.process_count(), 'devices', len(jax.devices()))
 
 
 @pytest.mark.parametrize("case", ["unknown_flag", "missing_dataset", "nan_dataset", "bad_horizon",
-                                  "short_episodes"])
+                                  "short_episodes", "zero_obs", "zero_ckpt_every"])
 def test_train_cli_rejects_bad_input(tmp_path, case):
   data = write_random(tmp_path / "data")
   args = ["-m", "dpjax.train", f"--workdir={tmp_path / 'run'}", f"--dataset={data}",
@@ -188,10 +188,31 @@ def test_train_cli_rejects_bad_input(tmp_path, case):
   elif case == "short_episodes":
     args += ["--horizon=32", "--n_action=8", "--n_obs=2"]
     expect = "short"
+  elif case == "zero_obs":  # once an internal window-padding error, not naming the flag
+    args.append("--n_obs=0")
+    expect = "--n_obs=0 must be"
+  elif case == "zero_ckpt_every":  # once a ZeroDivisionError traceback at the first step
+    args.append("--ckpt_every=0")
+    expect = "--ckpt_every=0 must be"
   r = _run(args)
   assert r.returncode != 0, r.stdout[-2000:]
   assert expect in (r.stderr + r.stdout).lower(), r.stderr[-2000:]
   assert "Traceback" not in r.stderr, r.stderr[-3000:]
+  if case.startswith("zero_"):  # refused before anything is written
+    assert not os.path.exists(tmp_path / "run")
+
+
+@pytest.mark.parametrize("field,value", [
+    ("n_obs", 0), ("n_action", -1), ("horizon", 0), ("batch_size", 0), ("num_steps", 0),
+    ("log_every", 0), ("ckpt_every", 0), ("keep_ckpts", 0), ("warmup_steps", -1),
+    ("lr", 0.0), ("lr", float("nan")), ("lr", float("inf")), ("b1", 1.0), ("b2", -0.1),
+    ("weight_decay", -1e-6), ("ema_power", 0.0), ("ema_max_decay", 1.0), ("val_ratio", 1.0),
+    ("eta", 1.5), ("time_limit", -1.0), ("num_steps", 2.5)])
+def test_config_check_names_the_bad_flag(field, value):
+  from dpjax.config import TrainConfig
+  assert TrainConfig().check() == TrainConfig()  # the reference defaults are all usable
+  with pytest.raises(ValueError, match=f"--{field}="):
+    TrainConfig().replace(**{field: value}).check()
 
 
 def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
