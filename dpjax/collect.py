@@ -22,11 +22,12 @@ def define_flags():
   """The CLI flags; defined only when run as a program, so importing this module is free."""
   flags.DEFINE_string("env", "pusht", "registered env name")
   flags.DEFINE_string("expert", "", "expert name (default: the env's default expert)")
-  flags.DEFINE_integer("episodes", 200, "episodes to keep")
-  flags.DEFINE_integer("batch", 100, "episodes per compiled batch")
+  flags.DEFINE_integer("episodes", 200, "episodes to keep", lower_bound=1)
+  flags.DEFINE_integer("batch", 100, "episodes per compiled batch", lower_bound=1)
   flags.DEFINE_integer("seed", 0, "seed of the reset states and expert noise")
   flags.DEFINE_string("out", None, "output dataset directory")
-  flags.DEFINE_integer("steps", 0, "control steps cap per episode (0 = env default)")
+  flags.DEFINE_integer("steps", 0, "control steps cap per episode (0 = env default)",
+                       lower_bound=0)
   flags.DEFINE_bool("keep_failures", False,
                     "keep episodes the expert did not solve (default: drop them)")
   flags.DEFINE_bool("overwrite", False, "replace an existing dataset at --out")
@@ -36,6 +37,9 @@ def collect(env_name: str, n_episodes: int, seed: int = 0, expert_name: str = ""
             batch: int = 100, n_steps: int = 0, keep_failures: bool = False, log=print,
             expert_config: dict | None = None):
   """Run the env's expert batched and return an EpisodeStore of the kept episodes."""
+  if n_episodes < 1 or batch < 1 or n_steps < 0:
+    raise ValueError(f"need episodes >= 1, batch >= 1 and steps >= 0; got episodes={n_episodes}, "
+                     f"batch={batch}, steps={n_steps}")
   import jax
   import numpy as np
   import envs

@@ -24,18 +24,22 @@ def define_flags():
   """The CLI flags; defined only when run as a program, so importing this module is free."""
   flags.DEFINE_string("checkpoint", None, "run workdir (best/ used if present) or checkpoint dir")
   flags.DEFINE_string("env", "", "env to evaluate in (default: the training dataset's env)")
-  flags.DEFINE_integer("episodes", 500, "episodes, all run in one batch")
-  flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)")
+  flags.DEFINE_integer("episodes", 500, "episodes, all run in one batch", lower_bound=1)
+  flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)", lower_bound=0)
   flags.DEFINE_integer("seed", 100_000, "seed of the evaluation reset states and noise")
   flags.DEFINE_enum("sampler", "", ["", "ddim", "ddpm"], "sampler (default: checkpoint's)")
-  flags.DEFINE_integer("num_inference_steps", 0, "denoising steps (0 = checkpoint's)")
+  flags.DEFINE_integer("num_inference_steps", 0, "denoising steps (0 = checkpoint's)",
+                       lower_bound=0)
   flags.DEFINE_enum("timestep_spacing", "", ["", "leading", "trailing", "linspace"],
                     "inference timestep spacing (default: checkpoint's); trailing starts at T-1")
-  flags.DEFINE_integer("n_action", 0, "executed actions per replan (0 = checkpoint's)")
+  flags.DEFINE_integer("n_action", 0, "executed actions per replan (0 = checkpoint's)",
+                       lower_bound=0)
   flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
   flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/eval)")
-  flags.DEFINE_integer("strip_episodes", 4, "episodes shown in rollouts.png (0 = none)")
-  flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls behind latency_ms")
+  flags.DEFINE_integer("strip_episodes", 4, "episodes shown in rollouts.png (0 = none)",
+                       lower_bound=0)
+  flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls behind latency_ms",
+                       lower_bound=1)
 
 
 def image_env_config(image_keys, size: int) -> dict:

@@ -20,12 +20,14 @@ from dpjax import train as train_lib  # defines the training flags
 
 _ROOT = flags.DEFINE_string("root", "runs/quickstart", "directory for the dataset, runs and report")
 _ENV = flags.DEFINE_string("env", "pusht", "registered env")
-_DEMOS = flags.DEFINE_integer("demos", 100, "expert episodes to collect")
-_COLLECT_BATCH = flags.DEFINE_integer("collect_batch", 50, "episodes per collection batch")
+_DEMOS = flags.DEFINE_integer("demos", 100, "expert episodes to collect", lower_bound=1)
+_COLLECT_BATCH = flags.DEFINE_integer("collect_batch", 50, "episodes per collection batch",
+                                      lower_bound=1)
 _DEMO_DATASET = flags.DEFINE_string("demo_dataset", "",
                                     "use this dataset instead of collecting (e.g. a shipped one)")
 _POLICIES = flags.DEFINE_list("policies", ["diffusion", "bc"], "policies to train and compare")
-_EVAL_EPISODES = flags.DEFINE_integer("episodes", 100, "evaluation episodes per policy")
+_EVAL_EPISODES = flags.DEFINE_integer("episodes", 100, "evaluation episodes per policy",
+                                      lower_bound=1)
 _EVAL_SEED = flags.DEFINE_integer("eval_seed", 100_000, "seed of the evaluation reset states")
 
 FLAGS = flags.FLAGS

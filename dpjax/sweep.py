@@ -63,7 +63,7 @@ def define_flags():
   flags.DEFINE_string("checkpoint", None, "run workdir (best/ used if present) or checkpoint dir")
   flags.DEFINE_string("env", "", "env to evaluate in (default: the training dataset's env)")
   flags.DEFINE_integer("episodes", 500, "episodes per point, all run in one batch")
-  flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)")
+  flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)", lower_bound=0)
   flags.DEFINE_integer("seed", 100_000, "seed of the reset states and noise, shared by all points")
   flags.DEFINE_list("num_inference_steps", [], "denoising steps to sweep (default: checkpoint's)")
   flags.DEFINE_list("samplers", [], "samplers to sweep: ddim, ddpm (default: checkpoint's)")
@@ -71,7 +71,7 @@ def define_flags():
   flags.DEFINE_list("timestep_spacings", [], "inference timestep spacings to sweep: leading, "
                     "trailing, linspace (default: checkpoint's)")
   flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
-  flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls per point")
+  flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls per point", lower_bound=1)
   flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/sweep)")
 
 
