@@ -104,8 +104,39 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
     restored = mngr.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(abstract_state)))["state"]
   except Exception as e:
-    raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore ({e})") from e
+    _quiet_abandoned_reads()
+    raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore, the files are "
+                          f"damaged or incomplete ({_brief(e)})") from None
+  finally:
+    mngr.close()
   return step, restored
+
+
+def _quiet_abandoned_reads():
+  """After a failed restore, the reads of the other arrays still finish in TensorStore's threads
+  and report to Orbax's event loop, which is closed by then: each prints an unraisable
+  'Event loop is closed' traceback (749 of them for one damaged Push-T checkpoint), and abandoned
+  read coroutines print the read error again, burying the one-line error. Drop exactly those;
+  everything else still reaches the previous hook."""
+  import sys
+  previous = sys.unraisablehook
+  if getattr(previous, "_dpjax_quiet", False):
+    return
+
+  def hook(u):
+    text = str(u.exc_value)
+    if not (text == "Event loop is closed" or "error while reading array index" in text):
+      previous(u)
+
+  hook._dpjax_quiet = True
+  sys.unraisablehook = hook
+
+
+def _brief(e: Exception) -> str:
+  """The first line of an Orbax/TensorStore error, without the store spec it appends."""
+  text = str(e).split("See full TensorStore details")[0].strip().splitlines()
+  text = text[0] if text else type(e).__name__
+  return text if len(text) <= 300 else text[:300] + " ..."
 
 
 def _check_shapes(stored, abstract, where: str):

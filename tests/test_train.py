@@ -233,6 +233,25 @@ def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
     checkpoint.restore_state(cfg.workdir, abstract)
 
 
+def test_damaged_checkpoint_is_named_without_a_traceback_flood(tmp_path, random_dataset):
+  from dpjax import train
+  cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, num_steps=3)
+  train.train(cfg, log=_quiet)
+  data_dir = os.path.join(cfg.workdir, "checkpoints", "3", "state")
+  files = [os.path.join(d, f) for d, _, fs in os.walk(data_dir) for f in fs
+           if os.sep + "d" + os.sep in os.path.join(d, f)]
+  biggest = max(files, key=os.path.getsize)
+  with open(biggest, "r+b") as f:  # a partial copy: the array chunks end early
+    f.truncate(os.path.getsize(biggest) // 4)
+  r = _run(["-m", "dpjax.eval", f"--checkpoint={cfg.workdir}", "--env=pusht", "--episodes=2",
+            f"--out={tmp_path / 'eval'}"])
+  assert r.returncode == 1, r.stdout[-2000:]
+  assert "damaged or incomplete" in r.stderr, r.stderr[-3000:]
+  # Orbax's abandoned reads once printed hundreds of 'Event loop is closed' tracebacks here.
+  assert "Traceback" not in r.stderr, r.stderr[-3000:]
+  assert not os.path.exists(tmp_path / "eval")
+
+
 def test_nan_loss_stops_and_keeps_last_good_checkpoint(tmp_path, random_dataset):
   from dpjax import checkpoint, train
   # A learning rate that diverges within a few steps; every step is a checkpoint candidate.
