@@ -78,7 +78,28 @@ def make_env(env, policy):
   if bad:
     raise ValueError(f"the policy needs {want} image observations {bad}; the env gives "
                      f"{ {k: shapes.get(k) for k in bad} } (observations: {sorted(shapes)})")
+  _check_lowdim(env, policy, shapes)
   return env
+
+
+def _check_lowdim(env, policy, shapes):
+  """A checkpoint evaluated in another task fails here, naming what differs, instead of inside
+  the traced rollout."""
+  import numpy as np
+  from dpjax import policy as policy_lib
+  keys = policy_lib.lowdim_keys(policy.chunk.obs_keys)
+  missing = [k for k in keys if k not in shapes]
+  if missing:
+    raise ValueError(f"the policy is conditioned on {missing}, which env {type(env).__name__} does "
+                     f"not observe (it has {sorted(shapes)}): was it trained on another task?")
+  width = sum(int(np.prod(shapes[k])) for k in keys)
+  want = policy_lib.normalizer_dim(policy.normalizer, "obs") if keys else 0
+  if width != want:
+    raise ValueError(f"the policy takes {want} low-dim observation values per step, the env "
+                     f"gives {width} for {list(keys)}")
+  if env.action_size != policy.action_dim:
+    raise ValueError(f"the policy outputs {policy.action_dim}-D actions, env "
+                     f"{type(env).__name__} takes {env.action_size}-D ones")
 
 
 class Evaluator:
