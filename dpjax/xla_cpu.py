@@ -12,8 +12,10 @@ data-parallel training tests 1.5-3x longer. So the option is set per program, th
 `jax.jit(..., compiler_options=...)`, on programs that step envs: expert collection, the env
 benchmark, the env tests and the policy evaluation (an arm policy evaluated over 16 episodes x 8
 steps on 2 cores: 0.56 s instead of 148 s; Push-T state and image evaluations ~10% faster,
-compiling ~20% faster; BENCHMARKS.md, "XLA:CPU fusion emitters and the arm"). Only on the CPU backend of the
-jaxlib releases it was checked on (VERIFIED); elsewhere `jit` is plain `jax.jit`.
+compiling ~20% faster; BENCHMARKS.md, "XLA:CPU fusion emitters and the arm"). Only on the CPU
+backend of the jaxlib releases it was checked on (VERIFIED); elsewhere `jit` is plain `jax.jit`.
+jaxlib 0.11.2 rejects the option ("INVALID_ARGUMENT: No such compile option", checked on the GPU
+machine's CPU backend, 2026-12-15), so 0.11 stays out of VERIFIED.
 """
 from __future__ import annotations
 
