@@ -49,11 +49,12 @@ grid() {
 if [ $mode = a ]; then
   xla_check
   gpid=""; [ "${GRID:-1}" = 1 ] && { grid $T & gpid=$!; }
-  # the MPC demos come back as soon as they exist, so a cut call still saves the collection
-  ( until [ -f runs/hand_reorient/demos/meta.json ]; do sleep 5; done; sleep 3; cp -r runs/hand_reorient/demos $R/reorient_demos ) &
-  wpid=$!
+  # demos collected here (none in the repo) come back as soon as they exist, so a cut call
+  # still saves the collection
+  wpid=""
+  [ -f runs/hand_reorient/demos/meta.json ] || { ( until [ -f runs/hand_reorient/demos/meta.json ]; do sleep 5; done; sleep 3; cp -r runs/hand_reorient/demos $R/reorient_demos ) & wpid=$!; }
   REORIENT_COLLECT_FLAGS=--steps=40 PHYSICS=skip TASKS=hand_reorient MPC_EPISODES=0 STEPS=${RSTEPS:-5000} BC_STEPS=${RBC_STEPS:-4000} TIME_LIMIT=${RTL:-170} OUT=$R/robots timeout $((T+10)) bash launch/robots_gpu.sh > $R/robots.log 2>&1
-  sleep 5; kill $wpid 2>/dev/null; [ -n "$gpid" ] && wait $gpid
+  sleep 5; [ -n "$wpid" ] && kill $wpid 2>/dev/null; [ -n "$gpid" ] && wait $gpid
 elif [ $mode = g ]; then
   grid $T
 else
