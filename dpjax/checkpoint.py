@@ -64,11 +64,12 @@ def _open(directory: str, step: int | None):
   directory = resolve_dir(directory)
   mngr = _manager(directory, 1, best=False, create=False)
   step = mngr.latest_step() if step is None else step
-  if step is None:
-    raise CheckpointError(f"no checkpoint found in {directory}")
-  if step not in mngr.all_steps():
-    raise CheckpointError(f"no checkpoint at step {step} in {directory}; "
-                          f"available: {sorted(mngr.all_steps())}")
+  steps = sorted(mngr.all_steps())
+  if step is None or step not in steps:
+    mngr.close()
+    if step is None:
+      raise CheckpointError(f"no checkpoint found in {directory}")
+    raise CheckpointError(f"no checkpoint at step {step} in {directory}; available: {steps}")
   return directory, mngr, step
 
 
@@ -79,6 +80,8 @@ def read_meta(directory: str, step: int | None = None) -> tuple[int, dict[str, A
     meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
   except Exception as e:  # orbax raises many types for unreadable files
     raise CheckpointError(f"checkpoint {directory} step {step}: cannot read metadata ({e})") from e
+  finally:
+    mngr.close()
   return step, meta
 
 
@@ -89,6 +92,13 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
   the names of the mismatching parameters instead of an opaque error.
   """
   directory, mngr, step = _open(directory, step)
+  try:
+    return step, _restore(mngr, directory, step, abstract_state)
+  finally:
+    mngr.close()
+
+
+def _restore(mngr, directory: str, step: int, abstract_state):
   try:
     stored = mngr.item_metadata(step)["state"]
   except Exception as e:
@@ -101,15 +111,12 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
       lambda x: x if getattr(x, "sharding", None) is not None
       else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local), abstract_state)
   try:
-    restored = mngr.restore(step, args=ocp.args.Composite(
+    return mngr.restore(step, args=ocp.args.Composite(
         state=ocp.args.StandardRestore(abstract_state)))["state"]
   except Exception as e:
     _quiet_abandoned_reads()
     raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore, the files are "
                           f"damaged or incomplete ({_brief(e)})") from None
-  finally:
-    mngr.close()
-  return step, restored
 
 
 def _quiet_abandoned_reads():
