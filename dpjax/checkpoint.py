@@ -8,6 +8,7 @@ so `dpjax.policy_io.load(dir)` needs nothing else.
 """
 from __future__ import annotations
 
+import contextlib
 import os
 from typing import Any
 
@@ -59,29 +60,32 @@ class Checkpointer:
     self.best.close()
 
 
-def _open(directory: str, step: int | None):
-  """(manager directory, a read-only manager, the step: the given one or the latest)."""
+@contextlib.contextmanager
+def _opened(directory: str, step: int | None):
+  """(manager directory, a read-only manager, the step: the given one or the latest); the
+  manager is closed on leaving, whatever happens inside."""
   directory = resolve_dir(directory)
   mngr = _manager(directory, 1, best=False, create=False)
-  step = mngr.latest_step() if step is None else step
-  steps = sorted(mngr.all_steps())
-  if step is None or step not in steps:
-    mngr.close()
+  try:
+    step = mngr.latest_step() if step is None else step
     if step is None:
       raise CheckpointError(f"no checkpoint found in {directory}")
-    raise CheckpointError(f"no checkpoint at step {step} in {directory}; available: {steps}")
-  return directory, mngr, step
+    if step not in mngr.all_steps():
+      raise CheckpointError(f"no checkpoint at step {step} in {directory}; "
+                            f"available: {sorted(mngr.all_steps())}")
+    yield directory, mngr, step
+  finally:
+    mngr.close()
 
 
 def read_meta(directory: str, step: int | None = None) -> tuple[int, dict[str, Any]]:
   """The JSON metadata of a checkpoint directory (a workdir, its checkpoints/ or best/)."""
-  directory, mngr, step = _open(directory, step)
-  try:
-    meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
-  except Exception as e:  # orbax raises many types for unreadable files
-    raise CheckpointError(f"checkpoint {directory} step {step}: cannot read metadata ({e})") from e
-  finally:
-    mngr.close()
+  with _opened(directory, step) as (directory, mngr, step):
+    try:
+      meta = mngr.restore(step, args=ocp.args.Composite(meta=ocp.args.JsonRestore()))["meta"]
+    except Exception as e:  # orbax raises many types for unreadable files
+      raise CheckpointError(
+          f"checkpoint {directory} step {step}: cannot read metadata ({e})") from e
   return step, meta
 
 
@@ -91,32 +95,26 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
   Shapes are compared leaf by leaf first, so a checkpoint from another configuration fails with
   the names of the mismatching parameters instead of an opaque error.
   """
-  directory, mngr, step = _open(directory, step)
-  try:
-    return step, _restore(mngr, directory, step, abstract_state)
-  finally:
-    mngr.close()
-
-
-def _restore(mngr, directory: str, step: int, abstract_state):
-  try:
-    stored = mngr.item_metadata(step)["state"]
-  except Exception as e:
-    raise CheckpointError(f"checkpoint {directory} step {step}: cannot read ({e})") from e
-  _check_shapes(stored, abstract_state, f"{directory} step {step}")
-  # A checkpoint written on N devices (or hosts) restores onto this process's devices: leaves
-  # without a target sharding go to the first local device.
-  local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-  abstract_state = jax.tree.map(
-      lambda x: x if getattr(x, "sharding", None) is not None
-      else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local), abstract_state)
-  try:
-    return mngr.restore(step, args=ocp.args.Composite(
-        state=ocp.args.StandardRestore(abstract_state)))["state"]
-  except Exception as e:
-    _quiet_abandoned_reads()
-    raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore, the files are "
-                          f"damaged or incomplete ({_brief(e)})") from None
+  with _opened(directory, step) as (directory, mngr, step):
+    try:
+      stored = mngr.item_metadata(step)["state"]
+    except Exception as e:
+      raise CheckpointError(f"checkpoint {directory} step {step}: cannot read ({e})") from e
+    _check_shapes(stored, abstract_state, f"{directory} step {step}")
+    # A checkpoint written on N devices (or hosts) restores onto this process's devices: leaves
+    # without a target sharding go to the first local device.
+    local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+    abstract_state = jax.tree.map(
+        lambda x: x if getattr(x, "sharding", None) is not None
+        else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local), abstract_state)
+    try:
+      restored = mngr.restore(step, args=ocp.args.Composite(
+          state=ocp.args.StandardRestore(abstract_state)))["state"]
+    except Exception as e:
+      _quiet_abandoned_reads()
+      raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore, the files are "
+                            f"damaged or incomplete ({_brief(e)})") from None
+  return step, restored
 
 
 def _quiet_abandoned_reads():
