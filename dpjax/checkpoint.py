@@ -70,9 +70,10 @@ def _opened(directory: str, step: int | None):
     step = mngr.latest_step() if step is None else step
     if step is None:
       raise CheckpointError(f"no checkpoint found in {directory}")
-    if step not in mngr.all_steps():
+    steps = mngr.all_steps()
+    if step not in steps:
       raise CheckpointError(f"no checkpoint at step {step} in {directory}; "
-                            f"available: {sorted(mngr.all_steps())}")
+                            f"available: {sorted(steps)}")
     yield directory, mngr, step
   finally:
     mngr.close()
