@@ -55,12 +55,20 @@ class _Handler(logging.Handler):
 def pytest_configure(config):
   import jax
   os.makedirs(_DIR, exist_ok=True)
-  worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
-  _state["out"] = open(os.path.join(_DIR, f"{worker}.jsonl"), "a", buffering=1)
+  worker = os.environ.get("PYTEST_XDIST_WORKER")
+  if worker is None:  # the xdist controller (configured before its workers) or a plain run:
+    for old in glob.glob(os.path.join(_DIR, "*.jsonl")):  # one run per profile, not a mix
+      os.remove(old)
+  _state["out"] = open(os.path.join(_DIR, f"{worker or 'main'}.jsonl"), "w", buffering=1)
   jax.config.update("jax_log_compiles", True)
   logger = logging.getLogger("jax")  # one handler on the parent: children propagate to it
   logger.addHandler(_Handler())
   logger.setLevel(logging.DEBUG)     # cache hits and misses are logged at DEBUG
+
+
+def pytest_unconfigure(config):
+  if _state["out"] is not None:
+    _state["out"].close()
 
 
 def pytest_runtest_setup(item):
