@@ -4,7 +4,8 @@ The suite is bound by XLA compile time on 2 CPU cores (README), so CI time is cu
 less, not by running less. This opt-in pytest plugin logs every compile (program name and
 seconds, from jax's own `jax_log_compiles` messages) and every persistent-cache hit, miss and
 write (with its cache key: the same program missing twice under two keys was compiled from
-different HLO or options), stamped with the running test, one JSON line each, per xdist worker:
+different HLO or options) and the hash of each part of that key (computation, compile options,
+XLA flags, ...), stamped with the running test, one JSON line each, per xdist worker:
 
   PYTHONPATH=tests JAX_PLATFORMS=cpu python -m pytest -n 2 --dist loadfile -p compile_profile \\
       --durations=0 --durations-min=3 > /tmp/durations.log
@@ -12,7 +13,8 @@ different HLO or options), stamped with the running test, one JSON line each, pe
 
 The second command prints, per test (slowest first), its wall time from pytest's durations
 report, its compile seconds and its cache writes and hits, then the programs that took the most
-compile time over the suite. Programs compiled inside subprocesses (the CLI, grid and
+compile time over the suite, then the programs compiled under more than one key, with how many
+distinct computations and compile options those keys hold. Programs compiled inside subprocesses (the CLI, grid and
 multi-process tests) are not seen. DPJAX_COMPILE_PROFILE names another output directory.
 """
 from __future__ import annotations
@@ -30,6 +32,7 @@ _DIR = os.environ.get("DPJAX_COMPILE_PROFILE", "/tmp/dpjax_compile_profile")
 _COMPILE = re.compile(r"Finished XLA compilation of (.*?) in ([\d.]+) sec")
 _CACHE = (("miss", "Cache miss for key"), ("hit", "Persistent compilation cache hit"),
           ("write", "Writing "))
+_PART = re.compile(r"get_cache_key hash of serialized (.*): (\w+)$")
 _state = {"test": "(collection)", "out": None}
 
 
@@ -38,8 +41,11 @@ class _Handler(logging.Handler):
     msg = record.getMessage()
     row = None
     m = _COMPILE.search(msg)
+    part = _PART.match(msg)
     if m:
       row = {"kind": "compile", "program": m.group(1), "s": float(m.group(2))}
+    elif part:  # one component of the next cache key: which part made two keys differ
+      row = {"kind": "part", "program": part.group(1), "key": part.group(2)}
     else:
       for kind, prefix in _CACHE:
         if msg.startswith(prefix):
@@ -90,7 +96,14 @@ def summarize(directory, durations_log=None, top=40):
   comp, n_comp = collections.Counter(), collections.Counter()
   by_prog, n_prog = collections.Counter(), collections.Counter()
   cache = collections.defaultdict(collections.Counter)
+  parts, keys = {}, collections.defaultdict(dict)  # program -> key -> its parts' hashes
   for r in rows:
+    if r["kind"] == "part":  # logged just before the miss or hit whose key they make up
+      parts[r["program"]] = r["key"]
+      continue
+    if r["kind"] in ("miss", "hit") and r["key"]:
+      keys[r["program"]].setdefault(r["key"], dict(parts))
+      parts = {}
     if r["kind"] == "compile":
       comp[r["test"]] += r["s"]
       n_comp[r["test"]] += 1
@@ -110,6 +123,15 @@ def summarize(directory, durations_log=None, top=40):
   print("|---|---|---|")
   for p, s in by_prog.most_common(15):
     print(f"| {p} | {s:.0f} | {n_prog[p]} |")
+  # The same program name under several keys: which part of the key differed (a different
+  # computation is a different program, or the same one traced differently; different compile
+  # options with one computation are the same program compiled twice).
+  print("\n| program | keys | computations | compile options |")
+  print("|---|---|---|---|")
+  for p, ks in sorted(keys.items(), key=lambda kv: -len(kv[1])):
+    if len(ks) > 1:
+      n = lambda part: len({v.get(part) for v in ks.values()})
+      print(f"| {p} | {len(ks)} | {n('computation')} | {n('compile_options')} |")
 
 
 if __name__ == "__main__":

@@ -36,6 +36,36 @@ if ROOT not in sys.path:
   sys.path.insert(0, ROOT)
 
 
+def env_jit(fn):
+  """`jit(fn)` for a program that steps MJX envs in a test, compiled so that every test file
+  running the same program shares one compile through the run's compilation cache.
+
+  The HLO jax emits for a program depends on what the process traced before it: jitted helpers
+  it calls (jnp.clip, jnp.where, ...) are emitted as one shared function or as several depending
+  on jax's tracing caches, which renumbers the module's functions and so changes its cache key.
+  The arm's step, traced by test_env_registry.py's smoke test and again after test_arm_robot.py's
+  IK test in the same worker, missed the cache under two keys and compiled twice (~50 s each). So
+  the program is traced from cleared tracing caches and compiled ahead of time (a compiled
+  program does not depend on those caches, so clearing them for the next one costs it nothing),
+  once per argument signature, with `dpjax.xla_cpu`'s options as dpjax compiles env programs.
+  (Compiling these at LLVM -O0 instead was measured too: the arm step compiled 10% faster and ran
+  4x slower, so the tests keep the default level.)"""
+  import jax
+  from dpjax import xla_cpu
+  options = xla_cpu.compiler_options()
+  compiled = {}
+
+  def call(*args):
+    leaves, tree = jax.tree.flatten(args)
+    sig = (tree, tuple(jax.typeof(x) for x in leaves))
+    if sig not in compiled:
+      jax.clear_caches()
+      compiled[sig] = jax.jit(fn, compiler_options=options).lower(*args).compile()
+    return compiled[sig](*args)
+
+  return call
+
+
 def tiny_config(**kw):
   from dpjax.config import TrainConfig
   base = dict(obs_keys=("state",), n_obs=2, n_action=4, horizon=8, down_dims=(16, 32),
@@ -104,3 +134,4 @@ def pytest_configure(config):
   # would undo _SLOW_FIRST.
   if hasattr(config.option, "loadscopereorder"):
     config.option.loadscopereorder = False
+

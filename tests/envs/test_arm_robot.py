@@ -4,8 +4,8 @@ MJX on CPU compiles slowly and, for this 15-DOF contact model, steps slowly (~1 
 step on the shared 2-core CPU, vmap does not amortise it), so: kinematics-only checks (FK, IK)
 run batched at B = 16; dynamics (grasp/lift/drop, random rollout) go through the arm_pick_place
 env's control step (Robot.control_step plus the task's metrics), compiled exactly as the env's
-own tests compile it (jit(vmap(.)) at batch BD = 2, default config), so the test run's
-compilation cache (tests/conftest.py) hands the compiled program on.
+own tests compile it (conftest.env_jit of vmap(.) at batch BD = 2, default config), so the test
+run's compilation cache (tests/conftest.py) hands the compiled program on.
 """
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 import envs
-from dpjax import xla_cpu
+from conftest import env_jit
 from envs.arm import common
 from envs.arm import robot as robot_lib
 
@@ -59,11 +59,11 @@ def rob(env):
 @pytest.fixture(scope="module")
 def fns(env, rob):
   return dict(
-      step=xla_cpu.jit(jax.vmap(env.step)),
-      rts=xla_cpu.jit(jax.vmap(env.reset_to_state)),
-      ik=xla_cpu.jit(jax.vmap(rob.ik)),
-      fk=xla_cpu.jit(jax.vmap(rob.forward_kinematics)),
-      self_contacts=xla_cpu.jit(jax.vmap(rob.robot_self_contacts)))
+      step=env_jit(jax.vmap(env.step)),
+      rts=env_jit(jax.vmap(env.reset_to_state)),
+      ik=env_jit(jax.vmap(rob.ik)),
+      fk=env_jit(jax.vmap(rob.forward_kinematics)),
+      self_contacts=env_jit(jax.vmap(rob.robot_self_contacts)))
 
 
 def _kin_data(rob, qs):

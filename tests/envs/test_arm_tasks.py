@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 import envs
-from dpjax import xla_cpu
+from conftest import env_jit
 from envs import experts
 from envs.arm import common, native
 
@@ -30,15 +30,15 @@ def _tcp(env, data):
 @pytest.fixture(scope="module")
 def push():
   env = envs.make("arm_block_push")
-  return dict(env=env, rts=xla_cpu.jit(jax.vmap(env.reset_to_state)),
-              step=xla_cpu.jit(jax.vmap(env.step)), runner=native.NativeRunner(env))
+  return dict(env=env, rts=env_jit(jax.vmap(env.reset_to_state)),
+              step=env_jit(jax.vmap(env.step)), runner=native.NativeRunner(env))
 
 
 @pytest.fixture(scope="module")
 def pick():
   env = envs.make("arm_pick_place")
-  return dict(env=env, rts=xla_cpu.jit(jax.vmap(env.reset_to_state)),
-              step=xla_cpu.jit(jax.vmap(env.step)), runner=native.NativeRunner(env))
+  return dict(env=env, rts=env_jit(jax.vmap(env.reset_to_state)),
+              step=env_jit(jax.vmap(env.step)), runner=native.NativeRunner(env))
 
 
 def _rts(rts, vecs):

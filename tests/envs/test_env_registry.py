@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import envs
-from dpjax import xla_cpu
+from conftest import env_jit
 
 
 def test_pusht_is_registered_and_make_builds_it():
@@ -85,14 +85,14 @@ def test_smoke_batched_episode(name):
   finiteness, and done at the step cap. MJX envs cost ~1 s per step and ~20 s per compile on 2
   CPU cores, so SMOKE_STEPS steps run from reset, then the episode's last step from a state
   whose step counter is one short of the cap. reset and step are compiled the way the env
-  tests compile them (jit(vmap(.)) at batch 2, default config), so the test run's compilation
-  cache (tests/conftest.py) hands the programs on instead of compiling them again."""
+  tests compile them (conftest.env_jit of vmap(.) at batch 2, default config), so the test run's
+  compilation cache (tests/conftest.py) hands the programs on instead of compiling them again."""
   env = envs.make(name)
   batch, n = 2, env.episode_length
   lo, hi = np.asarray(env.action_low), np.asarray(env.action_high)
   assert lo.shape == hi.shape == (env.action_size,)
   assert env.control_dt > 0 and isinstance(env.score_metric, str) and n > SMOKE_STEPS
-  reset, step = xla_cpu.jit(jax.vmap(env.reset)), xla_cpu.jit(jax.vmap(env.step))
+  reset, step = env_jit(jax.vmap(env.reset)), env_jit(jax.vmap(env.step))
 
   def check(st):
     assert set(st.obs) == set(env.observation_shapes)

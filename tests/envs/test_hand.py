@@ -9,7 +9,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from dpjax import rollout
+from conftest import env_jit
+from dpjax import rollout, xla_cpu
 from envs.hand import expert as expert_lib
 from envs.hand import relocate
 
@@ -25,12 +26,12 @@ def env():
 
 class Jitted:
   """One compiled copy of an env's functions, shared by a module's tests (MJX compiles slowly
-  and runs op by op without jit)."""
+  and runs op by op without jit), compiled as dpjax compiles env programs (conftest.env_jit)."""
 
   def __init__(self, env):
-    self.reset_to_state = jax.jit(env.reset_to_state)
-    self.step = jax.jit(env.step)
-    self.state_vector = jax.jit(env.state_vector)
+    self.reset_to_state = env_jit(env.reset_to_state)
+    self.step = env_jit(env.step)
+    self.state_vector = env_jit(env.state_vector)
 
 
 @pytest.fixture(scope="module")
@@ -104,9 +105,10 @@ def test_success_needs_the_ball_held_near_the_target(env, fns):
 
 @pytest.fixture(scope="module")
 def expert_rollout(env):
-  """8 episodes of the scripted expert, with their trajectories (one compile, ~40 s on CPU)."""
+  """8 episodes of the scripted expert, with their trajectories (one compile, ~40 s on CPU),
+  compiled as dpjax.collect compiles it."""
   ex = expert_lib.RelocateExpert(env)
-  run = jax.jit(lambda k: rollout.rollout(env, ex, None, k, 8, record=True))
+  run = xla_cpu.jit(lambda k: rollout.rollout(env, ex, None, k, 8, record=True))
   return ex, jax.device_get(run(jax.random.PRNGKey(11)))
 
 
@@ -196,8 +198,8 @@ def test_quat_angle_matches_float64_axis_angle():
 
 
 def test_reorient_reset_targets_need_a_real_turn_and_cube_rests_in_palm(renv):
-  n = 4
-  states = jax.jit(jax.vmap(renv.reset))(jax.random.split(jax.random.PRNGKey(0), n))
+  n = 2  # the batch of test_env_registry.py's smoke test, whose compiled reset this loads
+  states = env_jit(jax.vmap(renv.reset))(jax.random.split(jax.random.PRNGKey(0), n))
   err = np.asarray(states.metrics["orientation_error"])
   lo, hi = renv.config.target_angle
   assert np.all(err > lo - 1e-3) and np.all(err < hi + 1e-3)
