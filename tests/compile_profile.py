@@ -14,8 +14,9 @@ XLA flags, ...), stamped with the running test, one JSON line each, per xdist wo
 The second command prints, per test (slowest first), its wall time from pytest's durations
 report, its compile seconds and its cache writes and hits, then the programs that took the most
 compile time over the suite, then the programs compiled under more than one key, with how many
-distinct computations and compile options those keys hold. Programs compiled inside subprocesses (the CLI, grid and
-multi-process tests) are not seen. DPJAX_COMPILE_PROFILE names another output directory.
+distinct computations and compile options those keys hold. Programs compiled inside
+subprocesses (the CLI, grid and multi-process tests) are not seen. DPJAX_COMPILE_PROFILE names
+another output directory.
 """
 from __future__ import annotations
 
@@ -41,11 +42,10 @@ class _Handler(logging.Handler):
     msg = record.getMessage()
     row = None
     m = _COMPILE.search(msg)
-    part = _PART.match(msg)
     if m:
       row = {"kind": "compile", "program": m.group(1), "s": float(m.group(2))}
-    elif part:  # one component of the next cache key: which part made two keys differ
-      row = {"kind": "part", "program": part.group(1), "key": part.group(2)}
+    elif m := _PART.match(msg):  # one part of the next cache key: which part made two differ
+      row = {"kind": "part", "part": m.group(1), "hash": m.group(2)}
     else:
       for kind, prefix in _CACHE:
         if msg.startswith(prefix):
@@ -99,7 +99,7 @@ def summarize(directory, durations_log=None, top=40):
   parts, keys = {}, collections.defaultdict(dict)  # program -> key -> its parts' hashes
   for r in rows:
     if r["kind"] == "part":  # logged just before the miss or hit whose key they make up
-      parts[r["program"]] = r["key"]
+      parts[r["part"]] = r["hash"]
       continue
     if r["kind"] in ("miss", "hit") and r["key"]:
       keys[r["program"]].setdefault(r["key"], dict(parts))

@@ -134,4 +134,3 @@ def pytest_configure(config):
   # would undo _SLOW_FIRST.
   if hasattr(config.option, "loadscopereorder"):
     config.option.loadscopereorder = False
-
