@@ -9,6 +9,7 @@ so `dpjax.policy_io.load(dir)` needs nothing else.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 from typing import Any
 
@@ -108,23 +109,48 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
     abstract_state = jax.tree.map(
         lambda x: x if getattr(x, "sharding", None) is not None
         else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local), abstract_state)
+    # Before the restore, not after a failure: the abandoned reads report from TensorStore's
+    # threads as soon as the restore gives up, racing the `except` below.
+    _quiet_abandoned_reads(directory)
     try:
       restored = mngr.restore(step, args=ocp.args.Composite(
           state=ocp.args.StandardRestore(abstract_state)))["state"]
     except Exception as e:
-      _quiet_abandoned_reads()
       raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore, the files are "
                             f"damaged or incomplete ({_brief(e)})") from None
   return step, restored
 
 
-def _quiet_abandoned_reads():
-  """After a failed restore, the reads of the other arrays still finish in TensorStore's threads
+class _AbandonedReadFilter(logging.Filter):
+  """Drops asyncio's '... exception was never retrieved' records of reads from the checkpoint
+  directories being restored (their messages name the file read)."""
+
+  def __init__(self):
+    super().__init__()
+    self.dirs: set[str] = set()
+
+  def filter(self, record):
+    if "exception was never retrieved" not in str(record.msg):
+      return True
+    text = record.getMessage() + (str(record.exc_info[1]) if record.exc_info else "")
+    return not any(d in text for d in self.dirs)
+
+
+_READ_FILTER = _AbandonedReadFilter()
+
+
+def _quiet_abandoned_reads(directory: str):
+  """When a restore fails, the reads of the other arrays still finish in TensorStore's threads
   and report to Orbax's event loop, which is closed by then: each prints an unraisable
-  'Event loop is closed' traceback (749 of them for one damaged Push-T checkpoint), and abandoned
-  read coroutines print the read error again, burying the one-line error. Drop exactly those;
-  everything else still reaches the previous hook."""
+  'Event loop is closed' traceback (749 of them for one damaged Push-T checkpoint), and asyncio
+  logs each abandoned read task or future ('Task/Future exception was never retrieved') with its
+  read error again, burying the one-line error. Drop exactly those (a restore that succeeds
+  raises neither); everything else still reaches the previous hook and the log."""
   import sys
+  _READ_FILTER.dirs.add(os.path.abspath(directory))
+  logger = logging.getLogger("asyncio")
+  if _READ_FILTER not in logger.filters:
+    logger.addFilter(_READ_FILTER)
   previous = sys.unraisablehook
   if getattr(previous, "_dpjax_quiet", False):
     return

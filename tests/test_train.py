@@ -247,8 +247,11 @@ def test_damaged_checkpoint_is_named_without_a_traceback_flood(tmp_path, random_
             f"--out={tmp_path / 'eval'}"])
   assert r.returncode == 1, r.stdout[-2000:]
   assert "damaged or incomplete" in r.stderr, r.stderr[-3000:]
-  # Orbax's abandoned reads once printed hundreds of 'Event loop is closed' tracebacks here.
-  assert "Traceback" not in r.stderr, r.stderr[-3000:]
+  # Orbax's abandoned reads once printed hundreds of 'Event loop is closed' tracebacks here, and
+  # asyncio logged each abandoned read ('Task/Future exception was never retrieved'), in 2 of 6
+  # runs even after the first fix: the one-line error must be all there is.
+  assert "Traceback" not in r.stderr and "never retrieved" not in r.stderr, r.stderr[-3000:]
+  assert r.stderr.strip().count("\n") == 0, r.stderr[-3000:]
   assert not os.path.exists(tmp_path / "eval")
 
 
