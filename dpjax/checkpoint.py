@@ -94,19 +94,16 @@ def read_meta(directory: str, step: int | None = None) -> tuple[int, dict[str, A
 def restore_state(directory: str, abstract_state, step: int | None = None):
   """Restore a TrainState onto the shardings of `abstract_state` (from jax.eval_shape).
 
-  Shapes are compared leaf by leaf first, so a checkpoint from another configuration fails with
-  the names of the mismatching parameters instead of an opaque error.
+  A checkpoint from another configuration fails with the names of the mismatching parameters
+  instead of an opaque error. Shapes are compared only when the restore fails (Orbax's strict
+  restore refuses any shape or structure mismatch), because reading the per-array metadata first
+  costs as much as most of the restore (0.6 s against 0.8 s for a 400-array test state).
   """
   with _opened(directory, step) as (directory, mngr, step):
-    try:
-      stored = mngr.item_metadata(step)["state"]
-    except Exception as e:
-      raise CheckpointError(f"checkpoint {directory} step {step}: cannot read ({e})") from e
-    _check_shapes(stored, abstract_state, f"{directory} step {step}")
     # A checkpoint written on N devices (or hosts) restores onto this process's devices: leaves
     # without a target sharding go to the first local device.
     local = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    abstract_state = jax.tree.map(
+    target = jax.tree.map(
         lambda x: x if getattr(x, "sharding", None) is not None
         else jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=local), abstract_state)
     # Before the restore, not after a failure: the abandoned reads report from TensorStore's
@@ -114,8 +111,14 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
     _quiet_abandoned_reads(directory)
     try:
       restored = mngr.restore(step, args=ocp.args.Composite(
-          state=ocp.args.StandardRestore(abstract_state)))["state"]
+          state=ocp.args.StandardRestore(target, strict=True)))["state"]
     except Exception as e:
+      try:
+        stored = mngr.item_metadata(step)["state"]
+      except Exception as e_meta:
+        raise CheckpointError(f"checkpoint {directory} step {step}: cannot read "
+                              f"({_brief(e_meta)})") from None
+      _check_shapes(stored, abstract_state, f"{directory} step {step}")
       raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore, the files are "
                             f"damaged or incomplete ({_brief(e)})") from None
   return step, restored
