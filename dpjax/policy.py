@@ -140,15 +140,20 @@ class ChunkPolicy:
     return obs_dim + feats
 
   def init_params(self, key, obs_dim: int):
-    x = jnp.zeros((1, self.chunk.horizon, self.action_dim), jnp.float32)
-    cond = jnp.zeros((1, self.chunk.n_obs * self.obs_feature_dim(obs_dim)), jnp.float32)
+    # lazy_init traces the forward pass on shapes only and runs just the initialisers: the same
+    # values as `net.init` on zero inputs (bit for bit), without the forward computation. Outside
+    # jit that is the difference between ~1 s and ~25 s on 2 CPU cores (an untrained baseline);
+    # under jit it emits the same program, the forward pass being dead code there anyway.
+    x = jax.ShapeDtypeStruct((1, self.chunk.horizon, self.action_dim), jnp.float32)
+    cond = jax.ShapeDtypeStruct((1, self.chunk.n_obs * self.obs_feature_dim(obs_dim)),
+                                jnp.float32)
+    t = jax.ShapeDtypeStruct((1,), jnp.int32)
     if self.encoder is None:
-      return self.net.init({"params": key}, x, jnp.zeros((1,), jnp.int32), cond)["params"]
+      return self.net.lazy_init({"params": key}, x, t, cond)["params"]
     key_net, key_enc = jax.random.split(key)
-    image = jnp.zeros((1, self.image_size, self.image_size, 3), jnp.uint8)
-    return {"net": self.net.init({"params": key_net}, x, jnp.zeros((1,), jnp.int32),
-                                 cond)["params"],
-            "encoder": self.encoder.init({"params": key_enc}, image)["params"]}
+    image = jax.ShapeDtypeStruct((1, self.image_size, self.image_size, 3), jnp.uint8)
+    return {"net": self.net.lazy_init({"params": key_net}, x, t, cond)["params"],
+            "encoder": self.encoder.lazy_init({"params": key_enc}, image)["params"]}
 
   def encode_images(self, params, images: jax.Array) -> jax.Array:
     """uint8 [N, H, W, 3] -> [N, F] evaluation-mode (centre-crop) features."""

@@ -102,31 +102,11 @@ def _run(args, env=None, timeout=300):
                         timeout=timeout)
 
 
-def test_four_device_data_parallel_step_matches_one_device(tmp_path, random_dataset):
-  script = f"""
-import json, numpy as np, jax, sys
-sys.path.insert(0, {ROOT!r}); sys.path.insert(0, {os.path.join(ROOT, 'tests')!r})
-from conftest import tiny_config
-from dpjax import train, policy
-assert len(jax.devices()) == 4, jax.devices()
-out = {{}}
-for n in (1, 4):
-  cfg = tiny_config(workdir={str(tmp_path)!r} + f'/dev{{n}}', dataset={random_dataset!r},
-                    num_devices=n, num_steps=3, ckpt_every=3)
-  train.train(cfg, log=lambda *a: None)
-  _, p, _ = policy.load(cfg.workdir, use_ema=False)
-  out[n] = [np.asarray(x) for x in jax.tree.leaves(p)]
-err = max(float(np.max(np.abs(a - b)) / (np.max(np.abs(a)) + 1e-12)) for a, b in zip(out[1], out[4]))
-print(json.dumps({{'rel_err': err}}))
-"""
-  r = _run(["-c", script], env={"XLA_FLAGS": "--xla_force_host_platform_device_count=4"})
-  assert r.returncode == 0, r.stderr[-3000:]
-  err = json.loads(r.stdout.strip().splitlines()[-1])["rel_err"]
-  assert err < 1e-4, err
-
-
-def test_two_process_run_matches_single_process(tmp_path, random_dataset):
-  """Multi-host data parallelism via jax.distributed, two CPU processes on localhost."""
+def test_two_hosts_of_two_devices_match_one_device(tmp_path, random_dataset):
+  """Data parallelism over hosts and over the devices of each: two CPU processes on localhost
+  (jax.distributed), two emulated devices each, train as one 4-device mesh and end where a
+  single device does. (One run covers both: a separate one-process 4-device test cost another
+  ~140 s of compiling on 2 cores for the same sharded step.)"""
   import socket
   from dpjax import train
   with socket.socket() as s:
@@ -142,15 +122,17 @@ cfg = tiny_config(workdir={str(tmp_path / 'mh')!r}, dataset={random_dataset!r}, 
                   process_id=int(sys.argv[1]))
 train.train(cfg, log=lambda *a: None)
 import jax
-print('processes', jax.process_count(), 'devices', len(jax.devices()))
+print('processes', jax.process_count(), 'devices', len(jax.devices()),
+      'local', len(jax.local_devices()))
 """
-  e = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
+  flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
+  e = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
   procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=e, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in range(2)]
-  outs = [p.communicate(timeout=300) for p in procs]
+  outs = [p.communicate(timeout=400) for p in procs]
   for p, (out, err) in zip(procs, outs):
     assert p.returncode == 0, err[-3000:]
-    assert "processes 2 devices 2" in out, out
+    assert "processes 2 devices 4 local 2" in out, out
   single = tiny_config(workdir=str(tmp_path / "single"), dataset=random_dataset, num_steps=3,
                        ckpt_every=3)
   train.train(single, log=_quiet)
