@@ -3,7 +3,8 @@
     python -m dpjax.main --flagfile=experiments/pusht_quickstart.flags
 
 Every stage writes into --root and is skipped when its output already exists, so a killed job
-restarts where it stopped (training itself resumes from its last checkpoint).
+restarts where it stopped (training itself resumes from its last checkpoint). A training run
+stopped by SIGTERM or --time_limit ends the job there, with no evaluation and no report.
 The training flags (`--num_steps`, `--down_dims`, ...) are those of `dpjax.train`.
 """
 from __future__ import annotations
@@ -33,7 +34,8 @@ _EVAL_SEED = flags.DEFINE_integer("eval_seed", 100_000, "seed of the evaluation 
 FLAGS = flags.FLAGS
 
 
-def run(log=print) -> list[dict]:
+def run(log=print) -> list[dict] | None:
+  """The job; returns the report's rows, or None when a training run was stopped early."""
   import jax
   from dpjax import collect as collect_lib, eval as eval_lib, policy as policy_lib
   from dpjax import rollout as rollout_lib
@@ -59,8 +61,15 @@ def run(log=print) -> list[dict]:
     cfg = base.replace(policy=kind, dataset=dataset, workdir=workdir)
     log(f"[2/4] training {kind} ({i + 1}/{len(_POLICIES.value)}) -> {workdir}")
     t0 = time.time()
-    train_lib.train(cfg, log=log)
+    metrics = train_lib.train(cfg, log=log)
     train_s = time.time() - t0
+    if metrics.get("stopped"):
+      # A preempted job (SIGTERM, --time_limit) ends here: evaluating a half-trained policy would
+      # put a row in the report that says nothing about the configured run.
+      log(f"[2/4] {kind} stopped at step {metrics.get('step', '?')} of {cfg.num_steps} "
+          f"({metrics['stopped']}): no evaluation or report this time; rerun the same command "
+          f"to resume")
+      return None
 
     # ---------------------------------------------------------------- 3. batched evaluation
     log(f"[3/4] evaluating {kind} on {_EVAL_EPISODES.value} episodes")

@@ -261,3 +261,18 @@ def test_short_episodes_are_reported_by_count(tmp_path):
   train.train(tiny_config(workdir=str(tmp_path / "run"), dataset=data, num_steps=1, ckpt_every=1),
               log=lines.append)
   assert any("2 of 8 training episodes are shorter" in l for l in lines), lines
+
+
+def test_main_job_stops_without_a_report_when_training_is_stopped(tmp_path):
+  """The main job under a scheduler's limit: training checkpoints and stops (here --time_limit),
+  and the job ends there instead of evaluating a half-trained policy into the report."""
+  data = write_random(tmp_path / "data")
+  root = tmp_path / "job"
+  r = _run(["-m", "dpjax.main", f"--root={root}", f"--demo_dataset={data}", "--obs_keys=state",
+            "--down_dims=16,32", "--kernel_size=3", "--n_groups=4", "--step_embed_dim=16",
+            "--batch_size=8", "--horizon=8", "--n_action=4", "--num_steps=50", "--log_every=1",
+            "--time_limit=0.001"])
+  assert r.returncode == 0, r.stderr[-3000:]
+  assert "stopped at step 1 of 50" in r.stdout and "rerun the same command" in r.stdout, r.stdout
+  assert "[3/4]" not in r.stdout and not (root / "report.md").exists()
+  assert os.path.isdir(root / "diffusion" / "checkpoints") and not (root / "bc").exists()
