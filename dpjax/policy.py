@@ -142,8 +142,8 @@ class ChunkPolicy:
   def init_params(self, key, obs_dim: int):
     # lazy_init traces the forward pass on shapes only and runs just the initialisers: the same
     # values as `net.init` on zero inputs (bit for bit), without the forward computation. Outside
-    # jit that is the difference between ~1 s and ~25 s on 2 CPU cores (an untrained baseline);
-    # under jit it emits the same program, the forward pass being dead code there anyway.
+    # jit (an untrained baseline) that took 13 s instead of 25 s on 2 CPU cores, 0.5 s once the
+    # draws are compiled; under jit it emits the same program (the forward pass is dead code).
     x = jax.ShapeDtypeStruct((1, self.chunk.horizon, self.action_dim), jnp.float32)
     cond = jax.ShapeDtypeStruct((1, self.chunk.n_obs * self.obs_feature_dim(obs_dim)),
                                 jnp.float32)

@@ -1,7 +1,6 @@
 """End-to-end training behaviour: multimodality, resume, data parallelism, bad input."""
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -95,11 +94,14 @@ def test_sigterm_and_time_limit_checkpoint_then_resume_identically(tmp_path, ran
     np.testing.assert_array_equal(a, b)
 
 
-def _run(args, env=None, timeout=300):
-  e = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu")
-  e.update(env or {})
-  return subprocess.run([sys.executable, *args], cwd=ROOT, env=e, capture_output=True, text=True,
-                        timeout=timeout)
+def _env(**extra):
+  """The environment of a CLI or worker subprocess: this checkout, the CPU backend."""
+  return dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu", **extra)
+
+
+def _run(args, timeout=300):
+  return subprocess.run([sys.executable, *args], cwd=ROOT, env=_env(), capture_output=True,
+                        text=True, timeout=timeout)
 
 
 def test_two_hosts_of_two_devices_match_one_device(tmp_path, random_dataset):
@@ -126,7 +128,7 @@ print('processes', jax.process_count(), 'devices', len(jax.devices()),
       'local', len(jax.local_devices()))
 """
   flags = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2"
-  e = dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu", XLA_FLAGS=flags.strip())
+  e = _env(XLA_FLAGS=flags.strip())
   procs = [subprocess.Popen([sys.executable, "-c", script, str(i)], cwd=ROOT, env=e, text=True,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE) for i in range(2)]
   outs = [p.communicate(timeout=400) for p in procs]
