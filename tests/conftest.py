@@ -66,9 +66,16 @@ def env_jit(fn):
   return call
 
 
+# The tests' U-Net: one level (no down- or upsampling; those are tested in tests/nets against
+# references). Its programs compile in about half the time of a two-level (16, 32) net's: on 2
+# CPU cores the train state's init 10.4 s against 22.7 s, the train step 9.0 s against 19.4 s.
+TINY_DOWN_DIMS = (16,)
+TINY_DOWN_DIMS_FLAG = "--down_dims=" + ",".join(map(str, TINY_DOWN_DIMS))
+
+
 def tiny_config(**kw):
   from dpjax.config import TrainConfig
-  base = dict(obs_keys=("state",), n_obs=2, n_action=4, horizon=8, down_dims=(16, 32),
+  base = dict(obs_keys=("state",), n_obs=2, n_action=4, horizon=8, down_dims=TINY_DOWN_DIMS,
               kernel_size=3, n_groups=4, step_embed_dim=16, batch_size=32, num_steps=6,
               warmup_steps=2, log_every=3, ckpt_every=3, val_every=0, val_ratio=0.0,
               num_train_timesteps=20, num_inference_steps=5)

@@ -14,13 +14,13 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT, write_random
+from conftest import ROOT, TINY_DOWN_DIMS_FLAG, write_random
 from launch import grid
 
-# A 2-level U-Net of ~50k parameters, 2 steps; checkpoints at both steps so that removing the last
-# one leaves exactly what a run killed between them leaves.
-TINY_FLAGS = """--obs_keys=state
---down_dims=16,32
+# The tests' one-level U-Net (conftest.TINY_DOWN_DIMS), 2 steps; checkpoints at both steps so that
+# removing the last one leaves exactly what a run killed between them leaves.
+TINY_FLAGS = TINY_DOWN_DIMS_FLAG + """
+--obs_keys=state
 --kernel_size=3
 --n_groups=4
 --step_embed_dim=16
@@ -169,7 +169,8 @@ def test_value_type_errors(tmp_path, axis, value, expect):
 
 
 def test_combinations_the_trainer_rejects_stop_the_launch_or_are_skipped(tmp_path):
-  spec = _tiny(tmp_path, axes={"n_action": [4, 16], "horizon": [8, 9]})
+  spec = _tiny(tmp_path, axes={"n_action": [4, 16], "horizon": [8, 9]},
+               flags={"down_dims": [16, 32]})
   bad = grid.check_runs(spec, grid.expand(spec))
   # horizon 8 < n_obs - 1 + 16; 9 cannot be halved by the 2-level U-Net.
   assert set(bad) == {"n_action=4,horizon=9", "n_action=16,horizon=8", "n_action=16,horizon=9"}

@@ -9,7 +9,7 @@ import sys
 from conftest import ROOT, write_random
 from test_grid import TINY_FLAGS
 
-# test_grid's 2-level U-Net (~50k parameters); launch.scaling sets batch, steps and checkpoints.
+# test_grid's tiny U-Net; launch.scaling sets batch, steps and checkpoints.
 TINY = TINY_FLAGS
 
 

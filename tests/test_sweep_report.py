@@ -96,7 +96,7 @@ def _make_ckpt(workdir, drop_config_keys=()):
   from dpjax.data.normalize import Normalizer
   _register_toy()
   cfg = tiny_config(workdir=workdir, obs_keys=("state",), n_obs=2, n_action=4, horizon=8,
-                    down_dims=(8, 16), step_embed_dim=8, n_groups=4, kernel_size=3,
+                    down_dims=(8,), step_embed_dim=8, n_groups=4, kernel_size=3,
                     num_train_timesteps=T_TRAIN, num_inference_steps=2, sampler="ddim")
   rng = np.random.default_rng(0)
   norm = Normalizer.fit({"obs": rng.uniform(-1, 1, (64, 2)), "action": rng.uniform(-1, 1, (64, 2))},

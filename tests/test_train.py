@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT, tiny_config, write_bimodal, write_random
+from conftest import ROOT, TINY_DOWN_DIMS_FLAG, tiny_config, write_bimodal, write_random
 
 
 def _quiet(*a, **k):
@@ -29,9 +29,11 @@ def test_diffusion_samples_both_modes_where_regression_averages(tmp_path):
   from dpjax import policy as policy_lib, train
   data = write_bimodal(tmp_path / "bimodal")
   # Reference diffusion settings (100 training steps, DDIM-10); the tiny net needs ~1k steps for
-  # the deterministic DDIM sampler to land on the modes (DDPM gets there sooner).
+  # the deterministic DDIM sampler to land on the modes (DDPM gets there sooner). One U-Net level
+  # does as well here as two (32, 64), in half the compile time: samples on a mode 0.973 / 0.938 /
+  # 0.957 for training seeds 0 / 1 / 2, against 0.953 / 0.957 for seeds 0 / 1 with two levels.
   common = dict(dataset=data, num_steps=1200, batch_size=64, lr=1e-3, warmup_steps=20,
-                log_every=1200, ckpt_every=1200, ema="off", down_dims=(32, 64), step_embed_dim=32,
+                log_every=1200, ckpt_every=1200, ema="off", down_dims=(32,), step_embed_dim=32,
                 num_train_timesteps=100, num_inference_steps=10, sampler="ddim")
   train.train(tiny_config(workdir=str(tmp_path / "dp"), **common), log=_quiet)
   train.train(tiny_config(workdir=str(tmp_path / "bc"), policy="bc", **common), log=_quiet)
@@ -147,7 +149,7 @@ print('processes', jax.process_count(), 'devices', len(jax.devices()),
 def test_train_cli_rejects_bad_input(tmp_path, case):
   data = write_random(tmp_path / "data")
   args = ["-m", "dpjax.train", f"--workdir={tmp_path / 'run'}", f"--dataset={data}",
-          "--obs_keys=state", "--down_dims=16,32", "--kernel_size=3", "--n_groups=4",
+          "--obs_keys=state", TINY_DOWN_DIMS_FLAG, "--kernel_size=3", "--n_groups=4",
           "--step_embed_dim=16", "--batch_size=8", "--num_steps=2", "--horizon=8", "--n_action=4"]
   expect = None
   if case == "unknown_flag":
@@ -204,13 +206,13 @@ def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
   cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, num_steps=3)
   train.train(cfg, log=_quiet)
   with pytest.raises(ValueError, match="down_dims"):
-    train.train(cfg.replace(down_dims=(16, 64), num_steps=6), log=_quiet)
+    train.train(cfg.replace(down_dims=(24,), num_steps=6), log=_quiet)
   # The policy loader names mismatching parameter shapes when the stored config is bypassed.
   import jax
   from dpjax import checkpoint, policy as policy_lib, state as state_lib
   from dpjax.data.normalize import Normalizer
   _, meta = checkpoint.read_meta(cfg.workdir)
-  other = cfg.replace(down_dims=(16, 64))
+  other = cfg.replace(down_dims=(24,))
   pol = policy_lib.make_policy(other, Normalizer.from_dict(meta["normalizer"]), 3, 2)
   abstract = jax.eval_shape(lambda: state_lib.init_state(pol, other, jax.random.PRNGKey(0), 3))
   with pytest.raises(checkpoint.CheckpointError, match="does not match"):
@@ -271,7 +273,7 @@ def test_main_job_stops_without_a_report_when_training_is_stopped(tmp_path):
   data = write_random(tmp_path / "data")
   root = tmp_path / "job"
   r = _run(["-m", "dpjax.main", f"--root={root}", f"--demo_dataset={data}", "--obs_keys=state",
-            "--down_dims=16,32", "--kernel_size=3", "--n_groups=4", "--step_embed_dim=16",
+            TINY_DOWN_DIMS_FLAG, "--kernel_size=3", "--n_groups=4", "--step_embed_dim=16",
             "--batch_size=8", "--horizon=8", "--n_action=4", "--num_steps=50", "--log_every=1",
             "--time_limit=0.001"])
   assert r.returncode == 0, r.stderr[-3000:]

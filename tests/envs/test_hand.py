@@ -26,12 +26,18 @@ def env():
 
 class Jitted:
   """One compiled copy of an env's functions, shared by a module's tests (MJX compiles slowly
-  and runs op by op without jit), compiled as dpjax compiles env programs (conftest.env_jit)."""
+  and runs op by op without jit), compiled as dpjax compiles env programs (conftest.env_jit).
+  `step` of one state runs the env smoke test's program (vmap at batch 2) on two copies of it,
+  so the test run's compilation cache serves one compile to both files (~25 s each for the
+  hand's step on 2 CPU cores)."""
 
   def __init__(self, env):
     self.reset_to_state = env_jit(env.reset_to_state)
-    self.step = env_jit(env.step)
     self.state_vector = env_jit(env.state_vector)
+    step2 = env_jit(jax.vmap(env.step))
+    two = jax.jit(lambda *t: jax.tree.map(lambda x: jnp.stack([x, x]), t))
+    first = jax.jit(lambda t: jax.tree.map(lambda x: x[0], t))
+    self.step = lambda s, a: first(step2(*two(s, a)))
 
 
 @pytest.fixture(scope="module")
