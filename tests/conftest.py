@@ -69,16 +69,17 @@ def env_jit(fn):
 # The tests' U-Net: one level (no down- or upsampling; those are tested in tests/nets against
 # references). Its programs compile in about half the time of a two-level (16, 32) net's: on 2
 # CPU cores the train state's init 10.4 s against 22.7 s, the train step 9.0 s against 19.4 s.
-TINY_DOWN_DIMS = (16,)
-TINY_DOWN_DIMS_FLAG = "--down_dims=" + ",".join(map(str, TINY_DOWN_DIMS))
+TINY_NET = dict(down_dims=(16,), kernel_size=3, n_groups=4, step_embed_dim=16)
+# The same net as command-line flags, for the CLI, grid and scaling tests.
+TINY_NET_FLAGS = [f"--{k}=" + (",".join(map(str, v)) if isinstance(v, tuple) else str(v))
+                  for k, v in TINY_NET.items()]
 
 
 def tiny_config(**kw):
   from dpjax.config import TrainConfig
-  base = dict(obs_keys=("state",), n_obs=2, n_action=4, horizon=8, down_dims=TINY_DOWN_DIMS,
-              kernel_size=3, n_groups=4, step_embed_dim=16, batch_size=32, num_steps=6,
-              warmup_steps=2, log_every=3, ckpt_every=3, val_every=0, val_ratio=0.0,
-              num_train_timesteps=20, num_inference_steps=5)
+  base = dict(obs_keys=("state",), n_obs=2, n_action=4, horizon=8, **TINY_NET,
+              batch_size=32, num_steps=6, warmup_steps=2, log_every=3, ckpt_every=3, val_every=0,
+              val_ratio=0.0, num_train_timesteps=20, num_inference_steps=5)
   base.update(kw)
   return TrainConfig(**base)
 

@@ -14,16 +14,13 @@ import time
 import numpy as np
 import pytest
 
-from conftest import ROOT, TINY_DOWN_DIMS_FLAG, write_random
+from conftest import ROOT, TINY_NET_FLAGS, write_random
 from launch import grid
 
-# The tests' one-level U-Net (conftest.TINY_DOWN_DIMS), 2 steps; checkpoints at both steps so that
+# The tests' one-level U-Net (conftest.TINY_NET), 2 steps; checkpoints at both steps so that
 # removing the last one leaves exactly what a run killed between them leaves.
-TINY_FLAGS = TINY_DOWN_DIMS_FLAG + """
+TINY_FLAGS = "\n".join(TINY_NET_FLAGS) + """
 --obs_keys=state
---kernel_size=3
---n_groups=4
---step_embed_dim=16
 --batch_size=8
 --num_steps=2
 --horizon=8

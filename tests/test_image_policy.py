@@ -13,7 +13,7 @@ import os
 import numpy as np
 import pytest
 
-from conftest import ROOT, TINY_DOWN_DIMS, write_random
+from conftest import ROOT, TINY_NET, write_random
 
 CPU_FLAGS = os.path.join(ROOT, "experiments", "pusht_image_cpu.flags")
 
@@ -35,10 +35,9 @@ def flagfile_config(path, **overrides):
 def small_config(data, workdir, **kw):
   base = dict(dataset=data, workdir=workdir, render_size=48, crop_size=40,
               encoder_widths=(16, 16, 16, 16), encoder_feature_dim=16, encoder_num_kp=8,
-              down_dims=TINY_DOWN_DIMS, kernel_size=3, n_groups=4, step_embed_dim=16, n_action=4,
-              horizon=8, batch_size=16, num_steps=8, warmup_steps=2, log_every=1, ckpt_every=8,
-              num_train_timesteps=20, num_inference_steps=3, eval_env="", eval_episodes=3,
-              eval_steps=8)
+              **TINY_NET, n_action=4, horizon=8, batch_size=16, num_steps=8, warmup_steps=2,
+              log_every=1, ckpt_every=8, num_train_timesteps=20, num_inference_steps=3, eval_env="",
+              eval_episodes=3, eval_steps=8)
   base.update(kw)
   return flagfile_config(CPU_FLAGS, **base)
 
@@ -194,8 +193,7 @@ def test_policy_crops_randomly_in_training_and_centrally_otherwise():
   from dpjax.data.normalize import Normalizer
   from dpjax.nets import vision
   cfg = flagfile_config(CPU_FLAGS, render_size=42, crop_size=40, encoder_widths=(16,) * 4,
-                        encoder_feature_dim=8, encoder_num_kp=4, down_dims=TINY_DOWN_DIMS,
-                        kernel_size=3, n_groups=4, step_embed_dim=16)
+                        encoder_feature_dim=8, encoder_num_kp=4, **TINY_NET)
   norm = Normalizer.fit({"obs": np.array([[0.0, 0.0], [512.0, 512.0]], np.float32),
                          "action": np.array([[0.0, 0.0], [512.0, 512.0]], np.float32)},
                         {"obs": "limits", "action": "limits"})

@@ -8,7 +8,7 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import ROOT, TINY_DOWN_DIMS_FLAG, tiny_config, write_bimodal, write_random
+from conftest import ROOT, TINY_NET_FLAGS, tiny_config, write_bimodal, write_random
 
 
 def _quiet(*a, **k):
@@ -149,8 +149,8 @@ print('processes', jax.process_count(), 'devices', len(jax.devices()),
 def test_train_cli_rejects_bad_input(tmp_path, case):
   data = write_random(tmp_path / "data")
   args = ["-m", "dpjax.train", f"--workdir={tmp_path / 'run'}", f"--dataset={data}",
-          "--obs_keys=state", TINY_DOWN_DIMS_FLAG, "--kernel_size=3", "--n_groups=4",
-          "--step_embed_dim=16", "--batch_size=8", "--num_steps=2", "--horizon=8", "--n_action=4"]
+          "--obs_keys=state", *TINY_NET_FLAGS, "--batch_size=8", "--num_steps=2", "--horizon=8",
+          "--n_action=4"]
   expect = None
   if case == "unknown_flag":
     args.append("--horizn=8")
@@ -273,9 +273,8 @@ def test_main_job_stops_without_a_report_when_training_is_stopped(tmp_path):
   data = write_random(tmp_path / "data")
   root = tmp_path / "job"
   r = _run(["-m", "dpjax.main", f"--root={root}", f"--demo_dataset={data}", "--obs_keys=state",
-            TINY_DOWN_DIMS_FLAG, "--kernel_size=3", "--n_groups=4", "--step_embed_dim=16",
-            "--batch_size=8", "--horizon=8", "--n_action=4", "--num_steps=50", "--log_every=1",
-            "--time_limit=0.001"])
+            *TINY_NET_FLAGS, "--batch_size=8", "--horizon=8", "--n_action=4", "--num_steps=50",
+            "--log_every=1", "--time_limit=0.001"])
   assert r.returncode == 0, r.stderr[-3000:]
   assert "stopped at step 1 of 50" in r.stdout and "rerun the same command" in r.stdout, r.stdout
   assert "[3/4]" not in r.stdout and not (root / "report.md").exists()
