@@ -227,9 +227,15 @@ def test_policy_timestep_spacing_reaches_the_sampler(ckpt):
   direct = jax.jit(lambda k: diffusion.sample(
       denoise, trailing.schedule, k, (3, 8, 2), num_inference_steps=1,
       timestep_spacing="trailing"))(key)
-  np.testing.assert_allclose(chunk_t, np.asarray(direct), rtol=1e-6, atol=1e-6)
-  # One step at t = T - 1 vs one at t = 0: different denoiser calls, different chunks.
-  assert np.max(np.abs(chunk_t - chunk_l)) > 1e-3
+  # One DDIM step from t = T - 1 divides by sqrt(abar_{T-1}) (163x for this checkpoint's 8-step
+  # cosine schedule, 2,029x at 100 steps), so the float32 rounding of two separately compiled
+  # programs (a few ulp in the predicted noise) reaches ~1e-6 / sqrt(abar) in the unclipped
+  # chunk entries: 4.8e-6 on one CI host, where a 1e-6 tolerance failed.
+  amp = 1.0 / np.sqrt(float(trailing.schedule.alphas_cumprod[-1]))
+  tol = 1e-6 * amp
+  np.testing.assert_allclose(chunk_t, np.asarray(direct), rtol=0, atol=tol)
+  # One step at t = T - 1 vs one at t = 0: different denoiser calls, chunks far apart.
+  assert np.max(np.abs(chunk_t - chunk_l)) > 10 * tol
   with pytest.raises(ValueError, match=r"unknown timestep_spacing 'uniform'.*'trailing'"):
     trailing.with_sampler("ddim", 1, timestep_spacing="uniform")
   with pytest.raises(ValueError, match="unknown timestep_spacing"):
