@@ -270,7 +270,10 @@ def test_kmeans_silhouette_and_ari_on_known_blobs():
     np.testing.assert_allclose(np.sort(centres[:, 0]), [0, 5, 10], atol=0.1)
     assert silhouette(x, labels) > 0.9
     assert adjusted_rand_index([0, 0, 1, 1], [1, 1, 0, 0]) == 1.0
-    assert abs(adjusted_rand_index([0, 1, 0, 1], [0, 0, 1, 1])) < 0.6
+    # Hand-computed from the contingency tables (Hubert & Arabie): the unadjusted Rand index of
+    # these pairs is 1/3 and 5/6, so a missing chance adjustment fails here.
+    assert adjusted_rand_index([0, 1, 0, 1], [0, 0, 1, 1]) == pytest.approx(-0.5)
+    assert adjusted_rand_index([0, 0, 1, 2], [0, 0, 1, 1]) == pytest.approx(4 / 7)
     np.testing.assert_array_equal(kmeans(x, 3, seed=0)[0], labels)  # deterministic
 
 

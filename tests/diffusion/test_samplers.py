@@ -147,6 +147,24 @@ def test_timestep_spacings_hand_written(spacing, n):
         assert p.tolist() == want[1:] + [-1]
 
 
+# Worked by hand for T other than 100 (the formulas below would repeat the library's own
+# expressions): trailing round(T - k T / n) - 1, leading k (T // n) reversed, linspace
+# round(k (T - 1) / (n - 1)) reversed.
+SPACING_CASES_OTHER_T = {
+    ("trailing", 1000, 3): [999, 666, 332],   # 1000, 666.7, 333.3 -> 1000, 667, 333; minus 1
+    ("trailing", 7, 3): [6, 4, 1],            # 7, 4.67, 2.33 -> 7, 5, 2; minus 1
+    ("leading", 7, 3): [4, 2, 0],             # 7 // 3 = 2
+    ("linspace", 7, 3): [6, 3, 0],
+    ("leading", 1000, 3): [666, 333, 0],
+    ("linspace", 10, 4): [9, 6, 3, 0],
+}
+
+
+@pytest.mark.parametrize("spacing,T,n", sorted(SPACING_CASES_OTHER_T))
+def test_timestep_spacings_hand_written_other_T(spacing, T, n):
+    assert inference_timesteps(T, n, spacing).tolist() == SPACING_CASES_OTHER_T[(spacing, T, n)]
+
+
 @pytest.mark.parametrize("T", [1, 7, 10, 60, 100, 1000])
 def test_timestep_spacings_against_diffusers_formulas(T):
     for n in sorted({1, 2, 3, 5, 8, 10, 16, T // 3, T // 2, T - 1, T} & set(range(1, T + 1))):
@@ -483,7 +501,10 @@ def test_initial_noise_array_and_determinism():
     init_key, _ = jax.random.split(key)
     x_T2 = jax.random.normal(init_key, (2, 4, 2))
     from_shape = jax.jit(lambda k: sample(fn, s, k, (2, 4, 2), num_inference_steps=10, method="ddpm"))
-    np.testing.assert_array_equal(np.asarray(ddpm_from(x_T2, key)), np.asarray(from_shape(key)))
+    # Two programs (the draw fused into the sampler or not) may round differently; a wrong key
+    # would give unrelated values, O(1) apart.
+    np.testing.assert_allclose(np.asarray(ddpm_from(x_T2, key)), np.asarray(from_shape(key)),
+                               rtol=1e-5, atol=1e-5)
 
 
 def test_jit_vmap_and_nested_scan_with_traced_params():

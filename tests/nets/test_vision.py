@@ -356,9 +356,20 @@ def test_torchvision_loader_mapping(tmp_path):
   want = jax.eval_shape(ResNet18GN().init, jax.random.key(0), jnp.zeros((1, 32, 32, 3)))["params"]
   assert jax.tree.structure(params) == jax.tree.structure(want)
   assert count_params(params) == TORCHVISION_TRUNK_PARAMS
-  # Every trainable torchvision tensor except fc lands in exactly one param: sizes add up.
-  consumed = sum(v.size for k, v in sd.items()
-                 if k.endswith((".weight", ".bias")) and not k.startswith("fc."))
+  # Every trainable torchvision tensor except fc lands in its own param (all values are distinct
+  # random draws, so a swap of two same-shaped tensors, bn1 with bn2 or block 0 with block 1,
+  # fails here), and together they are the whole trunk.
+  consumed = 0
+  for name, v in sd.items():
+    mod, leaf = name.rsplit(".", 1)
+    if name.startswith("fc.") or leaf not in ("weight", "bias"):
+      continue
+    parts = mod.split(".")
+    node = params[mod] if len(parts) == 1 else params[f"{parts[0]}_{parts[1]}"]["_".join(parts[2:])]
+    field = "kernel" if v.ndim == 4 else ("scale" if leaf == "weight" else "bias")
+    want_v = v.transpose(2, 3, 1, 0) if v.ndim == 4 else v
+    np.testing.assert_array_equal(np.asarray(node[field]), want_v, err_msg=name)
+    consumed += v.size
   assert consumed == TORCHVISION_TRUNK_PARAMS
 
   w = sd["layer3.0.conv2.weight"]  # OIHW [256, 256, 3, 3]
