@@ -259,7 +259,16 @@ def main(argv):
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   from dpjax.config import quiet_libraries
   quiet_libraries()
-  down = tuple(int(x) for x in _DOWN.value)
+  from dpjax import cli
+  cli.exit_on_user_error(_run)
+
+
+def _run():
+  from dpjax import cli
+  down = tuple(cli.ints(_DOWN.value, "--down_dims"))
+  ddim_batches = cli.ints(_DDIM_BATCHES.value, "--ddim_batches")
+  env_batches = cli.ints(_ENV_BATCHES.value, "--batches")
+  seed_counts = cli.ints(_SEEDS.value, "--seeds")
   rows = []
   jobs = []  # one thunk per table row
   for what in _WHAT.value:
@@ -267,21 +276,22 @@ def main(argv):
       jobs += [lambda d=d, c=c: bench_train(d, _ITERS.value, _BATCH.value, down, c)
                for d in _DTYPES.value for c in _CONV.value]
     elif what == "ddim":
-      jobs += [lambda d=d, b=b, c=c: bench_ddim(d, _ITERS.value, int(b), down, c)
-               for d in _DTYPES.value for b in _DDIM_BATCHES.value for c in _CONV.value]
+      jobs += [lambda d=d, b=b, c=c: bench_ddim(d, _ITERS.value, b, down, c)
+               for d in _DTYPES.value for b in ddim_batches for c in _CONV.value]
     elif what == "data":
       jobs.append(lambda: bench_data(max(_ITERS.value, 20), _BATCH.value))
     elif what == "env":
-      jobs += [lambda b=b: bench_env(_ENV.value, int(b), _ENV_STEPS.value, _ITERS.value)
-               for b in _ENV_BATCHES.value]
+      jobs += [lambda b=b: bench_env(_ENV.value, b, _ENV_STEPS.value, _ITERS.value)
+               for b in env_batches]
     elif what == "eval":
       jobs += [lambda d=d: bench_eval(_ENV.value, _EPISODES.value, d, _ITERS.value, down)
                for d in _DTYPES.value]
     elif what == "seeds":
-      jobs += [lambda k=k: bench_seeds(int(k), _ITERS.value, _BATCH.value, down)
-               for k in _SEEDS.value]
+      jobs += [lambda k=k: bench_seeds(k, _ITERS.value, _BATCH.value, down)
+               for k in seed_counts]
     else:
-      raise app.UsageError(f"unknown benchmark {what!r}; use train, ddim, data, env, eval, seeds")
+      raise ValueError(f"--what: unknown benchmark {what!r}; use train, ddim, data, env, eval, "
+                       f"seeds")
   for job in jobs:
     rows.append(job())
     print(table(rows[-1:]), flush=True)

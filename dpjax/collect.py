@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 
 from absl import app, flags
@@ -110,15 +109,15 @@ def main(argv):
   quiet_libraries()
   if not FLAGS.out:
     raise app.UsageError("--out is required")
+  from dpjax import cli
+  cli.exit_on_user_error(_collect_from_flags, errors=(RuntimeError,))
+
+
+def _collect_from_flags():
   if os.path.exists(FLAGS.out) and not FLAGS.overwrite:
-    print(f"error: {FLAGS.out} exists; pass --overwrite to replace it", file=sys.stderr)
-    sys.exit(1)
-  try:
-    store = collect(FLAGS.env, FLAGS.episodes, FLAGS.seed, FLAGS.expert,
-                    min(FLAGS.batch, FLAGS.episodes), FLAGS.steps, FLAGS.keep_failures)
-  except (ValueError, RuntimeError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(1)
+    raise ValueError(f"{FLAGS.out} exists; pass --overwrite to replace it")
+  store = collect(FLAGS.env, FLAGS.episodes, FLAGS.seed, FLAGS.expert,
+                  min(FLAGS.batch, FLAGS.episodes), FLAGS.steps, FLAGS.keep_failures)
   store.save(FLAGS.out, overwrite=FLAGS.overwrite)
   print(f"wrote {store.n_episodes} episodes ({store.n_frames} frames) to {FLAGS.out}")
 

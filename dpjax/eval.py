@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 
 from absl import app, flags
@@ -169,30 +168,30 @@ def main(argv):
   quiet_libraries()
   if not FLAGS.checkpoint:
     raise app.UsageError("--checkpoint is required")
+  from dpjax import cli
+  cli.exit_on_user_error(_main)
+
+
+def _main():
   import jax
   import numpy as np
-  from dpjax import checkpoint, media, policy as policy_lib
-  try:
-    overrides = {}
-    if FLAGS.sampler:
-      overrides["sampler"] = FLAGS.sampler
-    if FLAGS.num_inference_steps:
-      overrides["num_inference_steps"] = FLAGS.num_inference_steps
-    if FLAGS.timestep_spacing:
-      overrides["timestep_spacing"] = FLAGS.timestep_spacing
-    policy, params, meta = policy_lib.load(FLAGS.checkpoint, use_ema=not FLAGS.no_ema, **overrides)
-    if FLAGS.n_action:
-      policy = policy_lib.with_n_action(policy, FLAGS.n_action)
-    env_name = FLAGS.env or meta.get("dataset_meta", {}).get("env") or meta["config"]["eval_env"]
-    if not env_name:
-      raise ValueError("cannot tell which env to use: pass --env")
-    env = make_env(env_name, policy)
-  except (ValueError, checkpoint.CheckpointError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(1)
+  from dpjax import checkpoint, cli, media, policy as policy_lib
+  overrides = {}
+  if FLAGS.sampler:
+    overrides["sampler"] = FLAGS.sampler
+  if FLAGS.num_inference_steps:
+    overrides["num_inference_steps"] = FLAGS.num_inference_steps
+  if FLAGS.timestep_spacing:
+    overrides["timestep_spacing"] = FLAGS.timestep_spacing
+  policy, params, meta = policy_lib.load(FLAGS.checkpoint, use_ema=not FLAGS.no_ema, **overrides)
+  if FLAGS.n_action:
+    policy = policy_lib.with_n_action(policy, FLAGS.n_action)
+  env_name = FLAGS.env or meta.get("dataset_meta", {}).get("env") or meta["config"]["eval_env"]
+  if not env_name:
+    raise ValueError("cannot tell which env to use: pass --env")
+  env = make_env(env_name, policy)
   out = FLAGS.out or os.path.join(checkpoint.resolve_dir(FLAGS.checkpoint), "..", "eval")
-  out = os.path.abspath(out)
-  os.makedirs(out, exist_ok=True)
+  out = cli.ensure_dir(os.path.abspath(out), "--out")
   # The strip shows the first evaluated episodes: the evaluation keeps their state vectors, so
   # no second rollout program is compiled for it.
   strip = FLAGS.strip_episodes if hasattr(env, "render") and hasattr(env, "state_vector") else 0

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import time
 
 from absl import app, flags
@@ -25,7 +24,8 @@ _DEMOS = flags.DEFINE_integer("demos", 100, "expert episodes to collect", lower_
 _COLLECT_BATCH = flags.DEFINE_integer("collect_batch", 50, "episodes per collection batch",
                                       lower_bound=1)
 _DEMO_DATASET = flags.DEFINE_string("demo_dataset", "",
-                                    "use this dataset instead of collecting (e.g. a shipped one)")
+                                    "use this existing dataset (any format dpjax.train reads) "
+                                    "instead of collecting into ROOT/demos")
 _POLICIES = flags.DEFINE_list("policies", ["diffusion", "bc"], "policies to train and compare")
 _EVAL_EPISODES = flags.DEFINE_integer("episodes", 100, "evaluation episodes per policy",
                                       lower_bound=1)
@@ -39,14 +39,21 @@ def run(log=print) -> list[dict] | None:
   import jax
   from dpjax import collect as collect_lib, eval as eval_lib, policy as policy_lib
   from dpjax import rollout as rollout_lib
-  base = config_lib.config_from_flags().check()  # bad training flags fail before collecting
-  root = os.path.abspath(_ROOT.value)
-  os.makedirs(root, exist_ok=True)
+  from dpjax import cli
+  # Bad flags fail here, before anything is collected, trained or written.
+  base = config_lib.config_from_flags().check()
+  policies = _check_policies(_POLICIES.value)
+  if _DEMO_DATASET.value and not os.path.isdir(_DEMO_DATASET.value):
+    raise ValueError(f"--demo_dataset={_DEMO_DATASET.value}: no such directory (leave it empty to "
+                     f"collect demos into --root)")
+  if base.pretrained_encoder and not os.path.isfile(base.pretrained_encoder):
+    raise ValueError(f"--pretrained_encoder={base.pretrained_encoder}: no such file")
+  root = cli.ensure_dir(os.path.abspath(_ROOT.value), "--root")
   t_start = time.time()
 
   # ------------------------------------------------------------------ 1. demonstrations
   dataset = _DEMO_DATASET.value or os.path.join(root, "demos")
-  if not os.path.exists(os.path.join(dataset, "meta.json")):
+  if not _DEMO_DATASET.value and not os.path.exists(os.path.join(dataset, "meta.json")):
     log(f"[1/4] collecting {_DEMOS.value} expert demos in {_ENV.value} -> {dataset}")
     store = collect_lib.collect(_ENV.value, _DEMOS.value, seed=FLAGS.seed,
                                 batch=min(_COLLECT_BATCH.value, _DEMOS.value), log=log)
@@ -56,10 +63,10 @@ def run(log=print) -> list[dict] | None:
 
   # ------------------------------------------------------------------ 2. training
   rows, evaluators = [], {}
-  for i, kind in enumerate(_POLICIES.value):
+  for i, kind in enumerate(policies):
     workdir = os.path.join(root, kind)
     cfg = base.replace(policy=kind, dataset=dataset, workdir=workdir)
-    log(f"[2/4] training {kind} ({i + 1}/{len(_POLICIES.value)}) -> {workdir}")
+    log(f"[2/4] training {kind} ({i + 1}/{len(policies)}) -> {workdir}")
     t0 = time.time()
     metrics = train_lib.train(cfg, log=log)
     train_s = time.time() - t0
@@ -102,16 +109,25 @@ def run(log=print) -> list[dict] | None:
   return rows
 
 
+def _check_policies(names: list[str]) -> list[str]:
+  known = config_lib.CHOICES["policy"]
+  if not names:
+    raise ValueError(f"--policies is empty; name one or more of {', '.join(known)}")
+  bad = [n for n in names if n not in known]
+  if bad:
+    raise ValueError(f"--policies: unknown {', '.join(map(repr, bad))}; use {', '.join(known)}")
+  if len(set(names)) != len(names):
+    raise ValueError(f"--policies repeats a policy: {','.join(names)}")
+  return list(names)
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
+  from dpjax import cli
   from dpjax.config import quiet_libraries
   quiet_libraries()
-  try:
-    run()
-  except (ValueError, train_lib.TrainingError, RuntimeError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(1)
+  cli.exit_on_user_error(run, errors=(train_lib.TrainingError, RuntimeError))
 
 
 if __name__ == "__main__":

@@ -35,9 +35,10 @@ import csv
 import json
 import math
 import os
-import sys
 
 from absl import app, flags
+
+from dpjax import cli
 
 FLAGS = flags.FLAGS
 
@@ -139,7 +140,9 @@ def load_grid(grid_dir: str) -> dict:
     manifest = _read_json(os.path.join(grid_dir, "manifest.json"))
   except (OSError, ValueError) as e:
     raise ReportError(f"cannot read {grid_dir}/manifest.json ({e})")
-  if not isinstance(manifest.get("runs"), list) or not isinstance(manifest.get("axes"), dict):
+  if (not isinstance(manifest, dict) or not isinstance(manifest.get("runs"), list)
+      or not isinstance(manifest.get("axes"), dict)
+      or not all(isinstance(r, dict) for r in manifest["runs"])):
     raise ReportError(f"{grid_dir}/manifest.json has no 'runs' list or 'axes' dict")
   recorded = manifest.get("grid_dir")
   runs = []
@@ -308,6 +311,7 @@ def report_grid(grid_dir: str, out: str) -> str:
   grid = load_grid(grid_dir)
   rows = group_rows(grid)
   table = grid_markdown(grid, rows)
+  cli.ensure_dir(out, "--out")
   write_grid_csv(os.path.join(out, "report.csv"), grid, rows)
   missing = [r for r in grid["runs"] if r["summary"] is None]
   axes = ", ".join(f"{a} = {v}" for a, v in grid["axes"].items())
@@ -370,9 +374,16 @@ def report_sweep(sweep_dir: str, out: str) -> str:
     sweep = _read_json(os.path.join(sweep_dir, "sweep.json"))
   except (OSError, ValueError) as e:
     raise ReportError(f"cannot read {sweep_dir}/sweep.json ({e})")
-  if not isinstance(sweep.get("points"), list):
+  if not isinstance(sweep, dict) or not isinstance(sweep.get("points"), list):
     raise ReportError(f"{sweep_dir}/sweep.json has no 'points' list")
+  for i, p in enumerate(sweep["points"]):
+    missing = [k for k in ("sampler", "num_inference_steps", "n_action")
+               if not isinstance(p, dict) or k not in p]
+    if missing:
+      raise ReportError(f"{sweep_dir}/sweep.json: point {i} has no {', '.join(missing)} (not "
+                        f"written by dpjax.sweep?)")
   rows = sweep_rows(sweep)
+  cli.ensure_dir(out, "--out")
   spacing = shows_spacing(sweep)
   axes = ["sampler", "num_inference_steps", "n_action"] + (["timestep_spacing"] if spacing else [])
   with open(os.path.join(out, "report.csv"), "w", newline="") as f:
@@ -464,10 +475,8 @@ def report(directory: str, out: str = "") -> str:
   directory = os.path.abspath(directory)
   out = os.path.abspath(out or os.path.join(directory, "report"))
   if os.path.isfile(os.path.join(directory, "manifest.json")):
-    os.makedirs(out, exist_ok=True)
     return report_grid(directory, out)
   if os.path.isfile(os.path.join(directory, "sweep.json")):
-    os.makedirs(out, exist_ok=True)
     return report_sweep(directory, out)
   raise ReportError(f"{directory} has neither manifest.json (a grid from launch/grid.py) nor "
                     f"sweep.json (a sweep from dpjax.sweep)")
@@ -476,11 +485,7 @@ def report(directory: str, out: str = "") -> str:
 def main(argv):
   if len(argv) != 2:
     raise app.UsageError("usage: python -m dpjax.report DIR [--out=DIR/report]")
-  try:
-    table = report(argv[1], FLAGS.out)
-  except (ValueError, ImportError, OSError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(1)
+  table = cli.exit_on_user_error(report, argv[1], FLAGS.out)
   print(table)
   print(f"wrote {os.path.abspath(FLAGS.out or os.path.join(argv[1], 'report'))}")
 

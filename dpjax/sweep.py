@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 import tempfile
 
 from absl import app, flags
@@ -228,36 +227,31 @@ def format_table(points: list[dict]) -> str:
   return tables.markdown(rows, cols, drop_empty=True)
 
 
-def _ints(values, name):
-  try:
-    return [int(v) for v in values]
-  except ValueError:
-    raise SweepError(f"--{name} must be a comma-separated list of integers, got {values}")
-
-
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   from dpjax.config import quiet_libraries
   quiet_libraries()
-  from dpjax import checkpoint
-  try:
-    if not FLAGS.checkpoint:
-      raise SweepError("--checkpoint is required")
-    if FLAGS.episodes < 1:
-      raise SweepError(f"--episodes must be >= 1, got {FLAGS.episodes}")
-    out = FLAGS.out or os.path.join(checkpoint.resolve_dir(FLAGS.checkpoint), "..", "sweep")
-    out = os.path.abspath(out)
-    wanted = (_ints(FLAGS.num_inference_steps, "num_inference_steps"), FLAGS.samplers,
-              _ints(FLAGS.n_action, "n_action"))
-    result = sweep(FLAGS.checkpoint, FLAGS.env, FLAGS.episodes, *wanted, FLAGS.seed, out,
-                   episode_steps=FLAGS.steps or None, use_ema=not FLAGS.no_ema,
-                   latency_iters=FLAGS.latency_iters, timestep_spacings=FLAGS.timestep_spacings)
-  except (ValueError, checkpoint.CheckpointError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(1)
+  from dpjax import cli
+  result, out = cli.exit_on_user_error(_main)
   print(format_table(result["points"]))
   print(f"wrote {out}/sweep.json")
+
+
+def _main():
+  from dpjax import checkpoint, cli
+  if not FLAGS.checkpoint:
+    raise SweepError("--checkpoint is required")
+  if FLAGS.episodes < 1:
+    raise SweepError(f"--episodes must be >= 1, got {FLAGS.episodes}")
+  wanted = (cli.ints(FLAGS.num_inference_steps, "--num_inference_steps"), FLAGS.samplers,
+            cli.ints(FLAGS.n_action, "--n_action"))
+  out = FLAGS.out or os.path.join(checkpoint.resolve_dir(FLAGS.checkpoint), "..", "sweep")
+  out = cli.ensure_dir(os.path.abspath(out), "--out")
+  result = sweep(FLAGS.checkpoint, FLAGS.env, FLAGS.episodes, *wanted, FLAGS.seed, out,
+                 episode_steps=FLAGS.steps or None, use_ema=not FLAGS.no_ema,
+                 latency_iters=FLAGS.latency_iters, timestep_spacings=FLAGS.timestep_spacings)
+  return result, out
 
 
 if __name__ == "__main__":

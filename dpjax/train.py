@@ -12,7 +12,6 @@ import dataclasses
 import json
 import math
 import os
-import sys
 import time
 from typing import Any
 
@@ -89,7 +88,8 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
       jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU-only hosts, tests
     jax.distributed.initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
   is_main = jax.process_index() == 0
-  os.makedirs(cfg.workdir, exist_ok=True)
+  from dpjax import cli
+  cli.ensure_dir(cfg.workdir, "--workdir")
   devices = jax.devices()
   if cfg.num_devices:
     if cfg.num_devices > len(devices):
@@ -468,24 +468,24 @@ class _MetricsWriter:
       self.tb[0].close()
 
 
+def _train_from_flags() -> dict:
+  cfg = config_lib.config_from_flags()
+  if cfg.seeds:
+    from dpjax import policy as policy_lib, seeds
+    if policy_lib.image_keys(cfg.obs_keys):
+      raise ValueError("--seeds does not handle image observations yet; train one --seed at "
+                       "a time")
+    return seeds.train_seeds(cfg)
+  return train(cfg)
+
+
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   from dpjax.config import quiet_libraries
   quiet_libraries()
-  try:
-    cfg = config_lib.config_from_flags()
-    if cfg.seeds:
-      from dpjax import policy as policy_lib, seeds
-      if policy_lib.image_keys(cfg.obs_keys):
-        raise ValueError("--seeds does not handle image observations yet; train one --seed at "
-                         "a time")
-      metrics = seeds.train_seeds(cfg)
-    else:
-      metrics = train(cfg)
-  except (ValueError, TrainingError, FileNotFoundError, ImportError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(1)
+  from dpjax import cli
+  metrics = cli.exit_on_user_error(_train_from_flags, errors=(TrainingError,))
   print(json.dumps(metrics))
 
 

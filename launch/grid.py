@@ -108,12 +108,16 @@ def _now() -> str:
 
 def _read_json(path: str, default=None):
   try:
-    with open(path) as f:
+    with open(path, encoding="utf-8") as f:
       return json.load(f)
   except FileNotFoundError:
     return default
   except json.JSONDecodeError as e:
     raise GridError(f"{path} is not valid JSON (line {e.lineno}, column {e.colno}): {e.msg}")
+  except UnicodeDecodeError:
+    raise GridError(f"{path} is not a JSON text file (not UTF-8)")
+  except OSError as e:
+    raise GridError(f"cannot read {path}: {e.strerror or e}")
 
 
 def write_json_atomic(path: str, obj) -> None:
@@ -796,10 +800,28 @@ def format_status(manifest: dict, rows: list[dict], grid_dir: str | None = None)
 # ============================================================================ manifest
 def load_manifest(grid_dir: str) -> dict:
   path = os.path.join(grid_dir, MANIFEST)
+  if os.path.exists(grid_dir) and not os.path.isdir(grid_dir):
+    raise GridError(f"{grid_dir} is a file, not a grid directory")
   manifest = _read_json(path)
   if manifest is None:
     raise GridError(f"no {MANIFEST} in {grid_dir}: not a grid directory (launch a spec into it "
                     f"first)")
+  return _check_manifest(manifest, path)
+
+
+def _check_manifest(manifest, path: str) -> dict:
+  """A manifest this launcher wrote: a damaged or foreign one is an error naming it, not a
+  KeyError deep in status or launch."""
+  if not isinstance(manifest, dict):
+    raise GridError(f"{path} is not a grid manifest (a JSON {type(manifest).__name__}, not an "
+                    f"object)")
+  missing = [k for k in ("name", "spec", "runs") if k not in manifest]
+  if missing:
+    raise GridError(f"{path} is not a grid manifest (no {', '.join(missing)}); it was not written "
+                    f"by launch/grid.py, or is damaged: move it away and launch again")
+  if not isinstance(manifest["spec"], dict) or not isinstance(manifest["runs"], list) or not all(
+      isinstance(r, dict) and "name" in r for r in manifest["runs"]):
+    raise GridError(f"{path} is damaged ('spec' must be an object and 'runs' a list of runs)")
   return manifest
 
 
@@ -825,6 +847,8 @@ def write_manifest(grid_dir: str, spec: dict, runs: list[Run], skipped: dict[str
   """Create GRID_DIR/manifest.json, or check that the existing one is of the same spec."""
   path = os.path.join(grid_dir, MANIFEST)
   old = _read_json(path)
+  if old is not None:
+    _check_manifest(old, path)
   if old is not None and _spec_key(old["spec"]) != _spec_key(spec):
     diff = [k for k in SPEC_KEYS if k != "doc" and old["spec"].get(k) != spec.get(k)]
     if not force:
@@ -1211,8 +1235,11 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
     if compile_cache != "none":
       env["JAX_COMPILATION_CACHE_DIR"] = os.path.abspath(
           compile_cache or os.path.join(grid_dir, "jax_cache"))
+    if os.path.exists(grid_dir) and not os.path.isdir(grid_dir):
+      raise GridError(f"--grid_dir={grid_dir} is a file, not a directory")
     old = _read_json(os.path.join(grid_dir, MANIFEST))
     if old is not None:
+      _check_manifest(old, os.path.join(grid_dir, MANIFEST))
       if _local_launcher_alive(old):
         raise GridError(f"a local launcher (pid {old['local']['pid']}) is still running this "
                         f"grid; wait for it or stop it with `python -m launch.grid cancel "

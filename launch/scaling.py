@@ -30,7 +30,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 
 from absl import app, flags
 
@@ -53,8 +52,20 @@ def read_metrics(workdir: str) -> list[dict]:
   path = os.path.join(workdir, "metrics.jsonl")
   if not os.path.exists(path):
     return []
-  with open(path) as f:
-    return [json.loads(line) for line in f if line.strip()]
+  records = []
+  with open(path, encoding="utf-8", errors="replace") as f:
+    for i, line in enumerate(f, 1):
+      if not line.strip():
+        continue
+      try:
+        records.append(json.loads(line))
+      except ValueError as e:
+        raise ScalingError(f"{path}, line {i}: not a JSON record ({e}); delete {workdir} or pass "
+                           f"--overwrite to train that run again") from e
+      if not isinstance(records[-1], dict) or "step" not in records[-1]:
+        raise ScalingError(f"{path}, line {i}: not a metrics record of dpjax.train; delete "
+                           f"{workdir} or pass --overwrite to train that run again")
+  return records
 
 
 def steady_rate(records: list[dict]) -> float:
@@ -82,8 +93,8 @@ def train_run(cfg, name: str, n_devices: int, batch: int, log=print) -> list[dic
   """One training run (reused when it finished before); its metrics records."""
   import dataclasses
   workdir = os.path.join(_OUT.value, name)
-  done = read_metrics(workdir)
-  if done and done[-1]["step"] >= _STEPS.value and not _OVERWRITE.value:
+  done = [] if _OVERWRITE.value else read_metrics(workdir)
+  if done and done[-1]["step"] >= _STEPS.value:
     log(f"{name}: finished before, reused")
     return done
   shutil.rmtree(workdir, ignore_errors=True)  # no intermediate checkpoint: start again
@@ -107,7 +118,8 @@ def table(rows: list[dict]) -> str:
 
 
 def scaling(log=print) -> list[dict]:
-  counts = [int(x) for x in _DEVICES.value]
+  from dpjax import cli
+  counts = cli.ints(_DEVICES.value, "--devices")
   if not counts or min(counts) < 1:
     raise ScalingError(f"--devices={','.join(_DEVICES.value)}: device counts must be >= 1")
   try:
@@ -116,6 +128,7 @@ def scaling(log=print) -> list[dict]:
     raise ScalingError(str(e)) from e
   if not cfg.dataset:
     raise ScalingError("--dataset is required (or a --flagfile that sets it)")
+  cli.ensure_dir(_OUT.value, "--out")
   import jax
   available = jax.device_count()
   per = _PER_DEVICE.value
@@ -148,12 +161,9 @@ def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
   config_lib.quiet_libraries()
-  os.makedirs(_OUT.value, exist_ok=True)
-  try:
-    rows = scaling()
-  except ScalingError as e:
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(1)
+  from dpjax import cli
+
+  rows = cli.exit_on_user_error(scaling, errors=(ScalingError,))
   print()
   print(table(rows))
 

@@ -231,7 +231,9 @@ def test_slurm_script_maps_array_tasks_to_the_runs_left(tmp_path):
 
 
 @pytest.mark.parametrize("case", ["unknown_axis", "missing_flagfile", "unknown_executor",
-                                  "no_sbatch", "bad_json", "not_a_grid_dir"])
+                                  "no_sbatch", "bad_json", "not_a_grid_dir", "empty_manifest",
+                                  "binary_manifest", "launch_over_foreign_manifest",
+                                  "grid_dir_is_a_file"])
 def test_cli_user_errors_exit_1_without_traceback(tmp_path, case):
   spec = _tiny(tmp_path, axes={"seed": [0, 1]})
   args = ["launch", "spec.json", f"--grid_dir={tmp_path / 'G'}"]
@@ -253,14 +255,28 @@ def test_cli_user_errors_exit_1_without_traceback(tmp_path, case):
     (tmp_path / "bad.json").write_text('{"name": "x", "axes": {')
     args[1] = "bad.json"
     expect = "not valid JSON"
-  else:
+  elif case == "not_a_grid_dir":
     args = ["status", str(tmp_path)]
     expect = "not a grid directory"
+  elif case == "grid_dir_is_a_file":
+    (tmp_path / "G").write_text("x")
+    args = ["status", str(tmp_path / "G")]
+    expect = "is a file, not a grid directory"
+  else:  # a damaged or foreign manifest in the grid directory: named, and left as it was
+    (tmp_path / "G").mkdir()
+    body = b"\xff\xfe\x00{" if case == "binary_manifest" else b"{}"
+    (tmp_path / "G" / "manifest.json").write_bytes(body)
+    if case != "launch_over_foreign_manifest":
+      args = ["status", str(tmp_path / "G")]
+    expect = "not UTF-8" if case == "binary_manifest" else "is not a grid manifest (no name, spec, runs)"
   _write_spec(tmp_path, spec)
   r = _cli(args, cwd=str(tmp_path), env=env, timeout=120)
   assert r.returncode == 1, (r.stdout, r.stderr)
   assert expect in r.stderr, r.stderr
   assert "Traceback" not in r.stderr, r.stderr
+  if case in ("empty_manifest", "binary_manifest", "launch_over_foreign_manifest"):
+    assert (tmp_path / "G" / "manifest.json").read_bytes() == body
+    assert sorted(os.listdir(tmp_path / "G")) == ["manifest.json"]
 
 
 # ============================================================================ local executor

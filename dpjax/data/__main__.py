@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 
 from absl import app, flags
 
@@ -36,7 +35,7 @@ if __name__ == "__main__":
   flags.DEFINE_float("fps", 0.0, "convert to lerobot: frame rate (default: the dataset's)")
   flags.DEFINE_string("task", "", "convert to lerobot: the task string of every episode")
   flags.DEFINE_string("robot_type", "unknown", "convert to lerobot: robot_type in info.json")
-  flags.DEFINE_bool("overwrite", False, "replace an existing output dataset")
+  flags.DEFINE_bool("overwrite", False, "replace an existing output dataset (or inspect's --json)")
 
 FLAGS = flags.FLAGS
 
@@ -45,8 +44,31 @@ def _usage(msg: str):
   raise app.UsageError(f"{msg}\n\n{__doc__}")
 
 
+def _inside(path: str, directory: str) -> bool:
+  path, directory = os.path.realpath(path), os.path.realpath(directory)
+  return os.path.commonpath([path, directory]) == directory
+
+
+def _check_report_paths(datasets: list[str]):
+  """inspect's --json and --plots, checked before the inspection: never inside a dataset it
+  reads, and the JSON never over an existing file unless --overwrite."""
+  from dpjax import cli
+  for flag, path in (("--json", FLAGS.json), ("--plots", FLAGS.plots)):
+    for d in datasets:
+      if path and _inside(path, d):
+        raise ValueError(f"{flag}={path} is inside the dataset {d}; write reports elsewhere")
+  if FLAGS.json:
+    if os.path.isdir(FLAGS.json):
+      raise ValueError(f"--json={FLAGS.json} is a directory; name a file")
+    if os.path.exists(FLAGS.json) and not FLAGS.overwrite:
+      raise ValueError(f"--json={FLAGS.json} exists; pass --overwrite to replace it")
+  if FLAGS.plots:
+    cli.ensure_dir(FLAGS.plots, "--plots")
+
+
 def _inspect(dataset: str):
   from dpjax.data import formats, quality
+  _check_report_paths([dataset] + ([FLAGS.ref] if FLAGS.ref else []))
   store = formats.open_dataset(dataset, key_map=FLAGS.keys or None)
   ref = formats.open_dataset(FLAGS.ref) if FLAGS.ref else None
   report = quality.inspect(store, action_key=FLAGS.action_key, ref_store=ref,
@@ -58,7 +80,6 @@ def _inspect(dataset: str):
       json.dump(report.to_json(), f, indent=1)
     print(f"wrote {FLAGS.json}")
   if FLAGS.plots:
-    os.makedirs(FLAGS.plots, exist_ok=True)
     for p in quality.plot_report(store, report, FLAGS.plots):
       print(f"wrote {p}")
 
@@ -97,14 +118,10 @@ def main(argv):
   want = 2 if cmd == "convert" else 1
   if len(rest) != want:
     _usage(f"{cmd} takes {want} path argument(s), got {rest}")
+  from dpjax import cli
   from dpjax.config import quiet_libraries
-  from dpjax.data import DatasetError
   quiet_libraries()
-  try:
-    {"inspect": _inspect, "filter": _filter, "convert": _convert}[cmd](*rest)
-  except (DatasetError, ValueError, FileNotFoundError, FileExistsError, ImportError) as e:
-    print(f"error: {e}", file=sys.stderr)
-    sys.exit(1)
+  cli.exit_on_user_error({"inspect": _inspect, "filter": _filter, "convert": _convert}[cmd], *rest)
 
 
 if __name__ == "__main__":
