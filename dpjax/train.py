@@ -58,6 +58,16 @@ class TrainingError(RuntimeError):
   """A run that cannot go on (diverged loss, unusable data); the message says why."""
 
 
+def _check_resumed_dims(meta: dict, obs_dim: int, action_dim: int, cfg) -> None:
+  """A resumed run's dataset must give the observation and action sizes it trained on."""
+  for what, have, key in (("observation", obs_dim, "obs_dim"), ("action", action_dim, "action_dim")):
+    want = meta.get(key)
+    if want is not None and int(want) != int(have):
+      raise ValueError(f"--workdir={cfg.workdir} was trained on {int(want)}-D {what}s per step, "
+                       f"but --dataset={cfg.dataset} gives {int(have)}-D ones (another dataset "
+                       f"or --obs_keys); use a new --workdir")
+
+
 def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) -> dict[str, Any]:
   """Run (or resume) one training run; returns the final metrics. See the module docstring.
 
@@ -116,6 +126,7 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
   if resume_step is not None:
     _, meta = checkpoint.read_meta(os.path.join(cfg.workdir, "checkpoints"), resume_step)
     config_lib.check_compatible(meta["config"], cfg, cfg.workdir)
+    _check_resumed_dims(meta, obs_all.shape[-1], act_all.shape[-1], cfg)
     normalizer = Normalizer.from_dict(meta["normalizer"])  # exactly the statistics it trained with
   else:
     normalizer = td.fit_normalizer(cfg)

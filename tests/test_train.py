@@ -207,6 +207,11 @@ def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
   train.train(cfg, log=_quiet)
   with pytest.raises(ValueError, match="down_dims"):
     train.train(cfg.replace(down_dims=(24,), num_steps=6), log=_quiet)
+  # Resumed on another dataset of the same keys but other sizes: named before the model is built.
+  wide = write_random(tmp_path / "wide", obs_dim=5)
+  with pytest.raises(ValueError, match="trained on 3-D observations per step, but --dataset=.* "
+                                       "gives 5-D ones"):
+    train.train(cfg.replace(dataset=wide, num_steps=6), log=_quiet)
   # The policy loader names mismatching parameter shapes when the stored config is bypassed.
   import jax
   from dpjax import checkpoint, policy as policy_lib, state as state_lib
