@@ -46,8 +46,7 @@ def run(log=print) -> list[dict] | None:
   if _DEMO_DATASET.value and not os.path.isdir(_DEMO_DATASET.value):
     raise ValueError(f"--demo_dataset={_DEMO_DATASET.value}: no such directory (leave it empty to "
                      f"collect demos into --root)")
-  if base.pretrained_encoder and not os.path.isfile(base.pretrained_encoder):
-    raise ValueError(f"--pretrained_encoder={base.pretrained_encoder}: no such file")
+  train_lib.check_pretrained_encoder(base)
   root = cli.ensure_dir(os.path.abspath(_ROOT.value), "--root")
   t_start = time.time()
 

@@ -34,7 +34,7 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   from dpjax import checkpoint, optim, policy as policy_lib, state as state_lib
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
-  from dpjax.train import TrainingError, _StopRequest, load_training_data
+  from dpjax.train import TrainingError, _StopRequest, check_resumed_dims, load_training_data
 
   # ============================================================================ setup
   cfg.check()
@@ -65,6 +65,7 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
     else:
       _, meta = checkpoint.read_meta(os.path.join(r.workdir, "checkpoints"), resume_step)
       config_lib.check_compatible(meta["config"], r, r.workdir)
+      check_resumed_dims(meta, d.obs_all.shape[-1], d.act_all.shape[-1], r)
       normalizers.append(Normalizer.from_dict(meta["normalizer"]))
   obs_dim, action_dim = datas[0].obs_all.shape[-1], datas[0].act_all.shape[-1]
   n_windows = np.array([len(d.train_windows) for d in datas], np.int32)

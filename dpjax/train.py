@@ -58,7 +58,15 @@ class TrainingError(RuntimeError):
   """A run that cannot go on (diverged loss, unusable data); the message says why."""
 
 
-def _check_resumed_dims(meta: dict, obs_dim: int, action_dim: int, cfg) -> None:
+def check_pretrained_encoder(cfg: config_lib.TrainConfig) -> None:
+  """--pretrained_encoder names a file that exists (checked before any work)."""
+  if cfg.pretrained_encoder and not os.path.isfile(cfg.pretrained_encoder):
+    raise FileNotFoundError(f"--pretrained_encoder={cfg.pretrained_encoder}: no such file (save "
+                            f"torchvision's resnet18 state_dict with np.savez; nothing is "
+                            f"downloaded)")
+
+
+def check_resumed_dims(meta: dict, obs_dim: int, action_dim: int, cfg) -> None:
   """A resumed run's dataset must give the observation and action sizes it trained on."""
   for what, have, key in (("observation", obs_dim, "obs_dim"), ("action", action_dim, "action_dim")):
     want = meta.get(key)
@@ -89,10 +97,7 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
     raise ValueError("--workdir is required (the run directory for checkpoints and metrics)")
   if not cfg.dataset:
     raise ValueError("--dataset is required (a directory written by `python -m dpjax.collect`)")
-  if cfg.pretrained_encoder and not os.path.isfile(cfg.pretrained_encoder):
-    raise FileNotFoundError(f"--pretrained_encoder={cfg.pretrained_encoder}: no such file (save "
-                            f"torchvision's resnet18 state_dict with np.savez; nothing is "
-                            f"downloaded)")
+  check_pretrained_encoder(cfg)
   if cfg.coordinator_address and cfg.num_processes > 1 and not _distributed_ready():
     if "jax_cpu_collectives_implementation" in jax.config.values:
       jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU-only hosts, tests
@@ -126,7 +131,7 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
   if resume_step is not None:
     _, meta = checkpoint.read_meta(os.path.join(cfg.workdir, "checkpoints"), resume_step)
     config_lib.check_compatible(meta["config"], cfg, cfg.workdir)
-    _check_resumed_dims(meta, obs_all.shape[-1], act_all.shape[-1], cfg)
+    check_resumed_dims(meta, obs_all.shape[-1], act_all.shape[-1], cfg)
     normalizer = Normalizer.from_dict(meta["normalizer"])  # exactly the statistics it trained with
   else:
     normalizer = td.fit_normalizer(cfg)

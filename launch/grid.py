@@ -799,19 +799,22 @@ def format_status(manifest: dict, rows: list[dict], grid_dir: str | None = None)
 
 # ============================================================================ manifest
 def load_manifest(grid_dir: str) -> dict:
-  path = os.path.join(grid_dir, MANIFEST)
-  if os.path.exists(grid_dir) and not os.path.isdir(grid_dir):
-    raise GridError(f"{grid_dir} is a file, not a grid directory")
-  manifest = _read_json(path)
+  manifest = read_manifest(grid_dir)
   if manifest is None:
     raise GridError(f"no {MANIFEST} in {grid_dir}: not a grid directory (launch a spec into it "
                     f"first)")
-  return _check_manifest(manifest, path)
+  return manifest
 
 
-def _check_manifest(manifest, path: str) -> dict:
-  """A manifest this launcher wrote: a damaged or foreign one is an error naming it, not a
-  KeyError deep in status or launch."""
+def read_manifest(grid_dir: str) -> dict | None:
+  """GRID_DIR's manifest, or None where there is none yet. A damaged or foreign one is an error
+  naming it, not a KeyError deep in status or launch."""
+  if os.path.exists(grid_dir) and not os.path.isdir(grid_dir):
+    raise GridError(f"{grid_dir} is a file, not a grid directory")
+  path = os.path.join(grid_dir, MANIFEST)
+  manifest = _read_json(path)
+  if manifest is None:
+    return None
   if not isinstance(manifest, dict):
     raise GridError(f"{path} is not a grid manifest (a JSON {type(manifest).__name__}, not an "
                     f"object)")
@@ -846,9 +849,7 @@ def write_manifest(grid_dir: str, spec: dict, runs: list[Run], skipped: dict[str
                    force: bool, python: str, env: dict, log=print) -> dict:
   """Create GRID_DIR/manifest.json, or check that the existing one is of the same spec."""
   path = os.path.join(grid_dir, MANIFEST)
-  old = _read_json(path)
-  if old is not None:
-    _check_manifest(old, path)
+  old = read_manifest(grid_dir)
   if old is not None and _spec_key(old["spec"]) != _spec_key(spec):
     diff = [k for k in SPEC_KEYS if k != "doc" and old["spec"].get(k) != spec.get(k)]
     if not force:
@@ -1235,11 +1236,8 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
     if compile_cache != "none":
       env["JAX_COMPILATION_CACHE_DIR"] = os.path.abspath(
           compile_cache or os.path.join(grid_dir, "jax_cache"))
-    if os.path.exists(grid_dir) and not os.path.isdir(grid_dir):
-      raise GridError(f"--grid_dir={grid_dir} is a file, not a directory")
-    old = _read_json(os.path.join(grid_dir, MANIFEST))
+    old = read_manifest(grid_dir)
     if old is not None:
-      _check_manifest(old, os.path.join(grid_dir, MANIFEST))
       if _local_launcher_alive(old):
         raise GridError(f"a local launcher (pid {old['local']['pid']}) is still running this "
                         f"grid; wait for it or stop it with `python -m launch.grid cancel "

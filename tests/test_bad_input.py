@@ -11,6 +11,11 @@ import pytest
 from conftest import ROOT
 
 
+def _cli(*args, timeout=120):
+  return subprocess.run([sys.executable, "-m", *map(str, args)], cwd=ROOT, capture_output=True,
+                        text=True, timeout=timeout, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+
+
 @pytest.mark.parametrize("module,bad", [
     ("dpjax.collect", "--batch=0"),
     ("dpjax.collect", "--episodes=0"),
@@ -27,8 +32,7 @@ def test_out_of_range_flag_is_named(tmp_path, module, bad):
   args = {"dpjax.collect": [f"--out={out}"], "dpjax.eval": [f"--checkpoint={tmp_path}", f"--out={out}"],
           "dpjax.sweep": [f"--checkpoint={tmp_path}", f"--out={out}"],
           "dpjax.main": [f"--root={out}"]}[module]
-  r = subprocess.run([sys.executable, "-m", module, *args, bad], cwd=ROOT, capture_output=True,
-                     text=True, timeout=120, env=dict(os.environ, JAX_PLATFORMS="cpu"))
+  r = _cli(module, *args, bad)
   assert r.returncode == 1, (r.stdout[-1000:], r.stderr[-2000:])
   assert bad.split("=")[0] in r.stderr and "Traceback" not in r.stderr, r.stderr[-2000:]
   assert not out.exists()
@@ -61,11 +65,6 @@ def test_policy_from_another_task_is_refused(obs_keys, obs_dim, action_dim, matc
   assert eval_lib.make_env("pusht", _policy(("agent_pos",), 2, 2)) is not None  # the matching one
   with pytest.raises(ValueError, match=match):
     eval_lib.make_env("pusht", _policy(obs_keys, obs_dim, action_dim))
-
-
-def _cli(*args, timeout=120):
-  return subprocess.run([sys.executable, "-m", *map(str, args)], cwd=ROOT, capture_output=True,
-                        text=True, timeout=timeout, env=dict(os.environ, JAX_PLATFORMS="cpu"))
 
 
 def _files(path):
