@@ -923,6 +923,19 @@ def _last_error(log_path: str, start: int) -> str:
   return lines[-1][:300] if lines else ""
 
 
+def _stopping_signal(rc: int) -> int | None:
+  """SIGTERM/SIGINT if a stage died of one (directly, or as a shell's 128 + n), else None.
+
+  scancel and a job's end signal every process of the job, in no set order: the stage can die of
+  its own SIGTERM before this task's handler has run, and it was stopped, not failed. This task
+  never signals a stage except to forward a stop, and a crash or the OOM killer is another signal
+  (SIGSEGV, SIGABRT, SIGKILL): those stay failures."""
+  for s in (signal.SIGTERM, signal.SIGINT):
+    if rc in (-s, 128 + s):
+      return int(s)
+  return None
+
+
 def _prepare_cmd(cmd, python):
   if isinstance(cmd, str):
     return ["bash", "-c", cmd]
@@ -984,9 +997,10 @@ def run_task(grid_dir: str, index: int) -> int:
       t0 = time.time()
       rc = forward.run(cmd, cwd, env, logf)
       say(f"{name}: exit {rc} after {time.time() - t0:.0f} s")
-      if forward.signum is not None:
-        record("stopped", stage=name, exit_code=rc, reason=signal.Signals(forward.signum).name)
-        return 128 + forward.signum
+      signum = forward.signum or _stopping_signal(rc)
+      if signum is not None:
+        record("stopped", stage=name, exit_code=rc, reason=signal.Signals(signum).name)
+        return 128 + signum
       if rc != 0:
         record("failed", stage=name, exit_code=rc, error=_last_error(run["log"], start))
         return rc if rc > 0 else 128 - rc

@@ -7,6 +7,7 @@ import json
 import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -394,6 +395,25 @@ def test_a_failing_run_is_failed_with_exit_code_and_error(tmp_path):
   assert record["state"] == "failed" and record["exit_code"] == 1 and record["stage"] == "train"
   assert "short" in record["error"] and record["log"] == run["log"]
   assert os.path.exists(run["log"])
+
+
+@pytest.mark.parametrize("sig,status,detail", [("TERM", "pending", "stopped (SIGTERM)"),
+                                                ("INT", "pending", "stopped (SIGINT)"),
+                                                ("KILL", "failed", "prepare exited -9")])
+def test_a_stage_killed_by_a_stop_signal_is_stopped_not_failed(tmp_path, sig, status, detail):
+  # scancel signals every process of the job in no set order, so a stage can die of its own
+  # SIGTERM before the task's handler runs (it failed test_slurm_status_and_cancel once). The
+  # stage here signals itself, so the task never sees the signal: a SIGTERM/SIGINT death is a stop
+  # (launch again to resume), a SIGKILL (the OOM killer) stays a failure.
+  spec = grid.load_spec(_write_spec(tmp_path, _tiny(tmp_path, axes={"seed": [0]}, prepare=[
+      {"creates": str(tmp_path / "never"), "command": ["bash", "-c", f"kill -{sig} $$"]}])))
+  g = str(tmp_path / "G")
+  grid.write_manifest(g, spec, grid.expand(spec, g), {}, False, sys.executable, {},
+                      log=lambda *a: None)
+  r = _cli(["run-task", g, "0"], cwd=str(tmp_path))
+  assert r.returncode == 128 + getattr(signal, f"SIG{sig}"), r.stdout + r.stderr
+  (row,) = grid.grid_status(g)
+  assert row["status"] == status and detail in row["detail"], row
 
 
 # ============================================================================ SLURM
