@@ -8,6 +8,7 @@ order, noise and timesteps depend only on (seed, step).
 """
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -15,7 +16,7 @@ import os
 import time
 from typing import Any
 
-from absl import app, flags, logging
+from absl import app, flags
 
 from dpjax import config as config_lib
 
@@ -82,12 +83,30 @@ def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) ->
   `stop_at` ends the run early after that step (as a preemption would, but after a checkpoint):
   tests use it to check that resuming reproduces an uninterrupted run.
   """
+  new_workdir = bool(cfg.workdir) and not os.path.exists(cfg.workdir)
+  try:
+    return _train(cfg, log, stop_at)
+  except BaseException:
+    if new_workdir:  # refused before writing anything (a NaN dataset, a bad net shape): no empty
+      _remove_empty_dirs(cfg.workdir)  # run directory is left behind
+    raise
+
+
+def _remove_empty_dirs(path: str) -> None:
+  """Remove `path` and its subdirectories if none holds a file (rmdir refuses a non-empty one, so
+  nothing written is ever removed)."""
+  for root, _, _ in os.walk(path, topdown=False):
+    with contextlib.suppress(OSError):
+      os.rmdir(root)
+
+
+def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, Any]:
   import jax
   import jax.numpy as jnp
   import numpy as np
   from jax.sharding import NamedSharding, PartitionSpec as P
 
-  from dpjax import checkpoint, data as data_lib, optim, policy as policy_lib, state as state_lib
+  from dpjax import checkpoint, optim, policy as policy_lib, state as state_lib
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
 
@@ -419,7 +438,6 @@ def encode_frames(policy, params, images, chunk: int = 256):
 
 def _with_pretrained_encoder(state, path, put):
   """A fresh state whose encoder trunk (params and EMA) starts from torchvision weights."""
-  import jax
   from dpjax.nets import vision
   trunk = put(vision.load_torchvision_resnet18(path))
 

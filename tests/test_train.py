@@ -184,7 +184,7 @@ def test_train_cli_rejects_bad_input(tmp_path, case):
   assert r.returncode != 0, r.stdout[-2000:]
   assert expect in (r.stderr + r.stdout).lower(), r.stderr[-2000:]
   assert "Traceback" not in r.stderr, r.stderr[-3000:]
-  if case.startswith("zero_"):  # refused before anything is written
+  if case != "unknown_flag":  # refused before anything is written: no empty run directory
     assert not os.path.exists(tmp_path / "run")
 
 
