@@ -64,7 +64,6 @@ def _policy(cfg, obs_dim=20, action_dim=2):
 
 def _train_setup(cfg, batch):
   """The reference step (gather + loss + AdamW + EMA) on a Push-T-sized random dataset."""
-  import jax
   import jax.numpy as jnp
   import numpy as np
   from dpjax import data as data_lib, optim, state as state_lib, step as step_lib

@@ -38,7 +38,6 @@ def run(log=print) -> list[dict] | None:
   """The job; returns the report's rows, or None when a training run was stopped early."""
   import jax
   from dpjax import collect as collect_lib, eval as eval_lib, policy as policy_lib
-  from dpjax import rollout as rollout_lib
   from dpjax import cli
   # Bad flags fail here, before anything is collected, trained or written.
   base = config_lib.config_from_flags().check()

@@ -165,7 +165,6 @@ def sweep(checkpoint: str, env, episodes: int, steps, samplers, n_actions, seed:
   `episode_steps` caps each episode's control steps (None = the env's cap).
   """
   import jax
-  import envs
   from dpjax import checkpoint as ckpt_lib, latency, policy as policy_lib, rollout as rollout_lib
   from dpjax.eval import Evaluator, make_env
   policy, params, meta = policy_lib.load(checkpoint, use_ema=use_ema)

@@ -1318,7 +1318,7 @@ def status(grid_dir: str, as_json: bool = False, log=print) -> int:
     jobs = manifest.get("slurm_jobs") or []
     if jobs:
       active = _active_jobs(manifest)
-      log(f"SLURM jobs: " + ", ".join(f"{j['job_id']}{' (active)' if j['job_id'] in active else ''}"
+      log("SLURM jobs: " + ", ".join(f"{j['job_id']}{' (active)' if j['job_id'] in active else ''}"
                                       for j in jobs))
   return 0
 

@@ -87,7 +87,6 @@ def tiny_config(**kw):
 def write_bimodal(path, n_episodes=40, length=12, seed=0):
   """One observation, two valid action chunks: half the episodes act +a, half -a, every frame."""
   from dpjax.data import EpisodeStore
-  rng = np.random.default_rng(seed)
   eps = []
   for i in range(n_episodes):
     sign = 1.0 if i % 2 == 0 else -1.0

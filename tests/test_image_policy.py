@@ -149,7 +149,6 @@ def test_frozen_encoder_stays_fixed_while_the_denoiser_trains(demos, tmp_path):
 
 
 def test_encoder_lr_scale_and_freezing_act_on_the_encoder_subtree_only():
-  import jax
   import jax.numpy as jnp
   from dpjax import optim
   params = {"net": {"w": jnp.ones(3)}, "encoder": {"backbone": {"w": jnp.ones(3)}}}

@@ -26,7 +26,6 @@ import json
 import time
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 

@@ -29,7 +29,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import mujoco
 from mujoco import mjx
 
 from envs.arm import robot as robot_lib

@@ -38,7 +38,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 from flax import struct
 from mujoco import mjx
 

@@ -1,7 +1,6 @@
 """diffusion_policy zarr replay buffers: reference layout read, exact round trip, bad input."""
 from __future__ import annotations
 
-import json
 import os
 import zipfile
 

@@ -9,7 +9,6 @@ import pytest
 
 from dpjax.diffusion import (
     TIMESTEP_SPACINGS,
-    add_noise,
     ddim_step,
     ddpm_step,
     inference_timesteps,
