@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import time
 from typing import Any
 
@@ -29,6 +30,14 @@ def _distributed_ready() -> bool:
   import jax
   check = getattr(jax.distributed, "is_initialized", None)
   return bool(check()) if check is not None else False
+
+
+def stopped_message(step: int, reason: str) -> str:
+  """The line a stopped run ends with; launch.grid reads the reason back (STOPPED_REASON)."""
+  return f"stopped at step {step} ({reason}); checkpoint saved, rerun the same command to resume"
+
+
+STOPPED_REASON = re.compile(r"stopped at step \d+ \((.+)\); checkpoint saved")
 
 
 class _StopRequest:
@@ -308,8 +317,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
     final_metrics = record
     if preempted:
       if done < cfg.num_steps and stop.reason:
-        log(f"stopped at step {done} ({stop.reason}); checkpoint saved, rerun the same command to "
-            f"resume")
+        log(stopped_message(done, stop.reason))
         final_metrics["stopped"] = stop.reason
       break
   stop.restore()

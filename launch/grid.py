@@ -936,6 +936,21 @@ def _stopping_signal(rc: int) -> int | None:
   return None
 
 
+def _trainer_stop_reason(log_path: str, start: int) -> str | None:
+  """Why the trainer of the attempt that began at byte `start` stopped early ('SIGTERM',
+  '--time_limit reached'), from its last line; None if it logged none. A SIGTERM from scancel can
+  reach the trainer before this task, which then never saw the signal itself."""
+  from dpjax.train import STOPPED_REASON
+  try:
+    with open(log_path, "rb") as f:
+      f.seek(max(start, os.path.getsize(log_path) - 65536))
+      text = f.read().decode(errors="replace")
+  except OSError:
+    return None
+  found = STOPPED_REASON.findall(text)
+  return found[-1] if found else None
+
+
 def _prepare_cmd(cmd, python):
   if isinstance(cmd, str):
     return ["bash", "-c", cmd]
@@ -1029,8 +1044,9 @@ def run_task(grid_dir: str, index: int) -> int:
       trained_now = True
     step = latest_step(run["workdir"])
     if step is None or step < run["num_steps"]:
+      why = _trainer_stop_reason(run["log"], start) or "no reason logged"
       record("stopped", stage="train", exit_code=0,
-             reason=f"training stopped at step {step}/{run['num_steps']} (--time_limit?)")
+             reason=f"training stopped at step {step}/{run['num_steps']}: {why}")
       say(rec["reason"] + "; launch again to resume")
       return 0
     if run.get("eval_cmd"):

@@ -416,6 +416,21 @@ def test_a_stage_killed_by_a_stop_signal_is_stopped_not_failed(tmp_path, sig, st
   assert row["status"] == status and detail in row["detail"], row
 
 
+def test_a_run_stopped_by_the_trainer_shows_the_trainers_reason(tmp_path, jax_cache):
+  # The trainer can be stopped without this task seeing a signal (scancel reaches it first, or
+  # its --time_limit): the status then gives the reason the trainer logged.
+  spec = grid.load_spec(_write_spec(tmp_path, _tiny(tmp_path, axes={"seed": [0]},
+                                                    flags={"time_limit": 0.001})))
+  g = str(tmp_path / "G")
+  grid.write_manifest(g, spec, grid.expand(spec, g), {}, False, sys.executable, {},
+                      log=lambda *a: None)
+  r = _cli(["run-task", g, "0"], cwd=str(tmp_path), env=_fast_env(jax_cache))
+  assert r.returncode == 0, r.stdout + r.stderr
+  (row,) = grid.grid_status(g)
+  assert row["status"] == "partial" and row["step"] == 1, row
+  assert "training stopped at step 1/2: --time_limit reached" in row["detail"], row
+
+
 # ============================================================================ SLURM
 def _slurm_up() -> bool:
   if not (shutil.which("sbatch") and shutil.which("sinfo") and shutil.which("squeue")):
