@@ -86,7 +86,8 @@ class TrainConfig:
   ckpt_every: int = 1000            # checkpoint every N steps (and at the end)
   keep_ckpts: int = 3               # last N checkpoints kept for resuming
   time_limit: float = 0.0           # seconds of training, then checkpoint and stop; rerun resumes
-                                    # (0 = none; SIGTERM, e.g. from a scheduler, does the same)
+                                    # (0 = none; SIGTERM, e.g. from a scheduler, and the
+                                    # first Ctrl-C do the same)
   val_every: int = 1000             # validation (denoising loss, sampled-chunk MSE) every N steps
   val_batches: int = 4              # validation batches per validation
   eval_env: str = ""                # env for periodic batched evaluation ("" = none)

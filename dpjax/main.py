@@ -4,7 +4,8 @@
 
 Every stage writes into --root and is skipped when its output already exists, so a killed job
 restarts where it stopped (training itself resumes from its last checkpoint). A training run
-stopped by SIGTERM or --time_limit ends the job there, with no evaluation and no report.
+stopped by SIGTERM, the first Ctrl-C or --time_limit ends the job there, with no evaluation and
+no report.
 The training flags (`--num_steps`, `--down_dims`, ...) are those of `dpjax.train`.
 """
 from __future__ import annotations

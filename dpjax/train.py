@@ -4,7 +4,8 @@
 
 A restarted run with the same --workdir resumes from its latest checkpoint and reaches the same
 result as an uninterrupted one: the step is folded into the RNG inside the jitted step, so data
-order, noise and timesteps depend only on (seed, step).
+order, noise and timesteps depend only on (seed, step). SIGTERM, --time_limit and the first
+Ctrl-C checkpoint and stop; a second Ctrl-C quits at once.
 """
 from __future__ import annotations
 
@@ -41,17 +42,27 @@ STOPPED_REASON = re.compile(r"stopped at step \d+ \((.+)\); checkpoint saved")
 
 
 class _StopRequest:
-  """Asks the loop to checkpoint and stop: on SIGTERM (schedulers, `timeout`) or at a deadline."""
+  """Asks the loop to checkpoint and stop: on SIGTERM (schedulers, `timeout`), on the first
+  Ctrl-C (SIGINT; a second one interrupts at once, as usual), or at a deadline."""
 
   def __init__(self, deadline: float | None):
     import signal
     import threading
-    self.deadline, self.reason, self._previous = deadline, None, None
+    self.deadline, self.reason, self._previous = deadline, None, {}
     if threading.current_thread() is threading.main_thread():
-      self._previous = signal.signal(signal.SIGTERM, self._on_term)
+      for s in (signal.SIGTERM, signal.SIGINT):
+        self._previous[s] = signal.signal(s, self._on_signal)
 
-  def _on_term(self, signum, frame):
-    self.reason = "SIGTERM"
+  def _on_signal(self, signum, frame):
+    import signal
+    if self.reason is None:
+      self.reason = signal.Signals(signum).name
+    if signum == signal.SIGINT:  # the next Ctrl-C gets the previous handler (KeyboardInterrupt)
+      previous = self._previous.get(signal.SIGINT)
+      signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
+      # os.write, not print: a handler that prints while the loop prints raises a reentrant call
+      os.write(2, b"\nCtrl-C: checkpointing at the end of this step, then stopping (the same "
+                  b"command resumes); Ctrl-C again to quit now without it\n")
 
   def requested(self) -> bool:
     if self.reason is None and self.deadline is not None and time.time() >= self.deadline:
@@ -59,9 +70,11 @@ class _StopRequest:
     return self.reason is not None
 
   def restore(self):
-    if self._previous is not None:
-      import signal
-      signal.signal(signal.SIGTERM, self._previous)
+    import signal
+    for s, handler in self._previous.items():
+      if handler is not None:
+        signal.signal(s, handler)
+    self._previous = {}
 
 
 class TrainingError(RuntimeError):
@@ -262,65 +275,67 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
   stop = _StopRequest(deadline)
   best = None
   final_metrics: dict[str, Any] = {}
-  for step in range(start, cfg.num_steps):
-    state, m = train_step(state, data, windows)
-    pending.append(m)
-    done = step + 1
-    at_log = done % cfg.log_every == 0 or done == cfg.num_steps
-    preempted = (stop_at is not None and done >= stop_at) or stop.requested()
-    at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
-    at_eval = evaluator is not None and ((cfg.eval_every and done % cfg.eval_every == 0)
-                                         or done == cfg.num_steps)
-    # Every evaluated step is also checkpointed, so the best checkpoint is the best evaluated one.
-    at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted or at_eval
-    if not (at_log or at_ckpt or at_val or at_eval):
-      continue
-    # Losses are read back only here, so the device never waits on the host between steps.
-    losses = np.asarray(jax.device_get([p["loss"] for p in pending]), np.float64)
-    if not np.all(np.isfinite(losses)):
-      bad = step + 1 - len(losses) + int(np.argmax(~np.isfinite(losses)))
-      where = (f"the last good checkpoint is step {last_good} in {cfg.workdir}/checkpoints"
-               if last_good is not None else "no checkpoint was written")
-      raise TrainingError(f"loss became {losses[~np.isfinite(losses)][0]} at step {bad}; "
-                          f"stopping ({where}). Lower --lr, check the dataset, or use --dtype=float32")
-    last = jax.device_get(pending[-1])
-    record = {"step": done, "loss": float(np.mean(losses)), "grad_norm": float(last["grad_norm"]),
-              "lr": float(last["lr"])}
-    now = time.time()
-    rate = (done - s_log) / max(now - t_log, 1e-9)
-    record["steps_per_s"] = rate
-    pending, t_log, s_log = [], now, done
-    if at_val:
-      record.update(validate(state))
-    if at_eval:
-      record.update(run_eval(state, done))
-    writer.write(record)
-    if at_log or at_val or at_eval:
-      eta = (cfg.num_steps - done) / max(rate, 1e-9)
-      extra = " ".join(f"{k}={v:.4g}" for k, v in record.items()
-                       if k.startswith(("val_", "eval_mean_score", "eval_success")))
-      log(f"step {done}/{cfg.num_steps} loss {record['loss']:.4f} {rate:.2f} steps/s "
-          f"ETA {_fmt_time(eta)} {extra}".rstrip())
-    if at_ckpt:
-      if not bool(all_finite(state.params)):
-        raise TrainingError(f"parameters became non-finite by step {done}; stopping (the last "
-                            f"good checkpoint is step {last_good} in {cfg.workdir}/checkpoints)")
-      # Best by the env evaluation when there is one, else by held-out denoising loss.
-      if evaluator is not None:
-        metric = record.get("eval_mean_score")
-      else:
-        metric = -record["val_loss"] if "val_loss" in record else None
-      ckpt.save(done, state, dict(meta, step=done, metrics=record), best_metric=metric)
-      last_good = done
-      if metric is not None and (best is None or metric > best):
-        best = metric
-    final_metrics = record
-    if preempted:
-      if done < cfg.num_steps and stop.reason:
-        log(stopped_message(done, stop.reason))
-        final_metrics["stopped"] = stop.reason
-      break
-  stop.restore()
+  try:
+    for step in range(start, cfg.num_steps):
+      state, m = train_step(state, data, windows)
+      pending.append(m)
+      done = step + 1
+      at_log = done % cfg.log_every == 0 or done == cfg.num_steps
+      preempted = (stop_at is not None and done >= stop_at) or stop.requested()
+      at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
+      at_eval = evaluator is not None and ((cfg.eval_every and done % cfg.eval_every == 0)
+                                           or done == cfg.num_steps)
+      # Every evaluated step is also checkpointed, so the best checkpoint is the best evaluated one.
+      at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted or at_eval
+      if not (at_log or at_ckpt or at_val or at_eval):
+        continue
+      # Losses are read back only here, so the device never waits on the host between steps.
+      losses = np.asarray(jax.device_get([p["loss"] for p in pending]), np.float64)
+      if not np.all(np.isfinite(losses)):
+        bad = step + 1 - len(losses) + int(np.argmax(~np.isfinite(losses)))
+        where = (f"the last good checkpoint is step {last_good} in {cfg.workdir}/checkpoints"
+                 if last_good is not None else "no checkpoint was written")
+        raise TrainingError(f"loss became {losses[~np.isfinite(losses)][0]} at step {bad}; "
+                            f"stopping ({where}). Lower --lr, check the dataset, or use --dtype=float32")
+      last = jax.device_get(pending[-1])
+      record = {"step": done, "loss": float(np.mean(losses)), "grad_norm": float(last["grad_norm"]),
+                "lr": float(last["lr"])}
+      now = time.time()
+      rate = (done - s_log) / max(now - t_log, 1e-9)
+      record["steps_per_s"] = rate
+      pending, t_log, s_log = [], now, done
+      if at_val:
+        record.update(validate(state))
+      if at_eval:
+        record.update(run_eval(state, done))
+      writer.write(record)
+      if at_log or at_val or at_eval:
+        eta = (cfg.num_steps - done) / max(rate, 1e-9)
+        extra = " ".join(f"{k}={v:.4g}" for k, v in record.items()
+                         if k.startswith(("val_", "eval_mean_score", "eval_success")))
+        log(f"step {done}/{cfg.num_steps} loss {record['loss']:.4f} {rate:.2f} steps/s "
+            f"ETA {_fmt_time(eta)} {extra}".rstrip())
+      if at_ckpt:
+        if not bool(all_finite(state.params)):
+          raise TrainingError(f"parameters became non-finite by step {done}; stopping (the last "
+                              f"good checkpoint is step {last_good} in {cfg.workdir}/checkpoints)")
+        # Best by the env evaluation when there is one, else by held-out denoising loss.
+        if evaluator is not None:
+          metric = record.get("eval_mean_score")
+        else:
+          metric = -record["val_loss"] if "val_loss" in record else None
+        ckpt.save(done, state, dict(meta, step=done, metrics=record), best_metric=metric)
+        last_good = done
+        if metric is not None and (best is None or metric > best):
+          best = metric
+      final_metrics = record
+      if preempted:
+        if done < cfg.num_steps and stop.reason:
+          log(stopped_message(done, stop.reason))
+          final_metrics["stopped"] = stop.reason
+        break
+  finally:
+    stop.restore()
   ckpt.close()
   writer.close()
   if not final_metrics:

@@ -74,6 +74,32 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, random_dataset):
     np.testing.assert_array_equal(a, b)
 
 
+def test_ctrl_c_checkpoints_and_a_second_one_quits(tmp_path, random_dataset):
+  """The first Ctrl-C stops like SIGTERM, after a checkpoint; a second one interrupts at once."""
+  import signal
+  from dpjax import checkpoint, train
+  before = signal.getsignal(signal.SIGINT)
+  cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, log_every=1,
+                    ckpt_every=100)
+
+  def ctrl_c_at_step_2(times):
+    def log(line):
+      if line.startswith("step 2/"):
+        for _ in range(times):
+          os.kill(os.getpid(), signal.SIGINT)
+    return log
+  out = train.train(cfg, log=ctrl_c_at_step_2(1))
+  assert out["stopped"] == "SIGINT" and out["step"] == 3, out
+  assert checkpoint.read_meta(cfg.workdir + "/checkpoints")[0] == 3
+  assert signal.getsignal(signal.SIGINT) is before             # handler removed afterwards
+  with pytest.raises(KeyboardInterrupt):
+    train.train(cfg.replace(workdir=str(tmp_path / "quit")), log=ctrl_c_at_step_2(2))
+  quit_ckpts = tmp_path / "quit" / "checkpoints"  # quit before any checkpoint: none is written
+  assert not quit_ckpts.exists() or not [d for d in os.listdir(quit_ckpts) if d.isdigit()]
+  assert signal.getsignal(signal.SIGINT) is before and \
+      signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+
+
 def test_sigterm_and_time_limit_checkpoint_then_resume_identically(tmp_path, random_dataset):
   """A scheduler's SIGTERM (or --time_limit) stops after a checkpoint; the rerun loses nothing."""
   import signal
