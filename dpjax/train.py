@@ -50,8 +50,11 @@ class _StopRequest:
     import threading
     self.deadline, self.reason, self._previous = deadline, None, {}
     if threading.current_thread() is threading.main_thread():
-      for s in (signal.SIGTERM, signal.SIGINT):
-        self._previous[s] = signal.signal(s, self._on_signal)
+      self._previous[signal.SIGTERM] = signal.signal(signal.SIGTERM, self._on_signal)
+      # A process that ignores SIGINT (started in the background, a pytest-xdist worker) keeps
+      # ignoring it: Ctrl-C in its terminal is meant for something else.
+      if signal.getsignal(signal.SIGINT) is not signal.SIG_IGN:
+        self._previous[signal.SIGINT] = signal.signal(signal.SIGINT, self._on_signal)
 
   def _on_signal(self, signum, frame):
     import signal

@@ -75,10 +75,10 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, random_dataset):
 
 
 def test_ctrl_c_checkpoints_and_a_second_one_quits(tmp_path, random_dataset):
-  """The first Ctrl-C stops like SIGTERM, after a checkpoint; a second one interrupts at once."""
+  """The first Ctrl-C stops like SIGTERM, after a checkpoint; a second one interrupts at once; a
+  process that ignored SIGINT before (started in the background) still ignores it."""
   import signal
   from dpjax import checkpoint, train
-  before = signal.getsignal(signal.SIGINT)
   cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, log_every=1,
                     ckpt_every=100)
 
@@ -88,16 +88,25 @@ def test_ctrl_c_checkpoints_and_a_second_one_quits(tmp_path, random_dataset):
         for _ in range(times):
           os.kill(os.getpid(), signal.SIGINT)
     return log
-  out = train.train(cfg, log=ctrl_c_at_step_2(1))
-  assert out["stopped"] == "SIGINT" and out["step"] == 3, out
-  assert checkpoint.read_meta(cfg.workdir + "/checkpoints")[0] == 3
-  assert signal.getsignal(signal.SIGINT) is before             # handler removed afterwards
-  with pytest.raises(KeyboardInterrupt):
-    train.train(cfg.replace(workdir=str(tmp_path / "quit")), log=ctrl_c_at_step_2(2))
-  quit_ckpts = tmp_path / "quit" / "checkpoints"  # quit before any checkpoint: none is written
-  assert not quit_ckpts.exists() or not [d for d in os.listdir(quit_ckpts) if d.isdigit()]
-  assert signal.getsignal(signal.SIGINT) is before and \
-      signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+  outer = signal.getsignal(signal.SIGINT)
+  try:
+    signal.signal(signal.SIGINT, signal.default_int_handler)  # as in a terminal (xdist ignores it)
+    out = train.train(cfg, log=ctrl_c_at_step_2(1))
+    assert out["stopped"] == "SIGINT" and out["step"] == 3, out
+    assert checkpoint.read_meta(cfg.workdir + "/checkpoints")[0] == 3
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handler removed after
+    with pytest.raises(KeyboardInterrupt):
+      train.train(cfg.replace(workdir=str(tmp_path / "quit")), log=ctrl_c_at_step_2(2))
+    quit_ckpts = tmp_path / "quit" / "checkpoints"  # quit before any checkpoint: none is written
+    assert not quit_ckpts.exists() or not [d for d in os.listdir(quit_ckpts) if d.isdigit()]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    out = train.train(cfg.replace(workdir=str(tmp_path / "ignored")), log=ctrl_c_at_step_2(1))
+    assert "stopped" not in out and out["step"] == cfg.num_steps, out
+    assert signal.getsignal(signal.SIGINT) is signal.SIG_IGN
+  finally:
+    signal.signal(signal.SIGINT, outer)
 
 
 def test_sigterm_and_time_limit_checkpoint_then_resume_identically(tmp_path, random_dataset):
