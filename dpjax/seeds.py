@@ -34,7 +34,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   from dpjax import checkpoint, optim, policy as policy_lib, state as state_lib
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
-  from dpjax.train import TrainingError, _StopRequest, check_resumed_dims, load_training_data
+  from dpjax.train import (TrainingError, _StopRequest, check_resumed_dims, load_training_data,
+                           stopped_message)
 
   # ============================================================================ setup
   cfg.check()
@@ -145,7 +146,7 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
           c.save(done, one, dict(meta, step=done, metrics=finals[i]))
       if preempted:
         if done < cfg.num_steps and stop.reason:
-          log(f"stopped at step {done} ({stop.reason}); checkpoints saved, rerun to resume")
+          log(stopped_message(done, stop.reason))
           for f in finals:
             f["stopped"] = stop.reason
         break

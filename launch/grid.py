@@ -909,14 +909,19 @@ def _task_env(manifest: dict) -> dict:
   return env
 
 
-def _last_error(log_path: str, start: int) -> str:
-  """The error line of the attempt that began at byte `start` of the log (what status shows)."""
+def _attempt_log(log_path: str, start: int) -> str:
+  """The (last 64 KiB of the) log of the attempt that began at byte `start`; '' if unreadable."""
   try:
     with open(log_path, "rb") as f:
       f.seek(max(start, os.path.getsize(log_path) - 65536))
-      lines = [l.strip() for l in f.read().decode(errors="replace").splitlines() if l.strip()]
+      return f.read().decode(errors="replace")
   except OSError:
     return ""
+
+
+def _last_error(log_path: str, start: int) -> str:
+  """The error line of the attempt that began at byte `start` of the log (what status shows)."""
+  lines = [l.strip() for l in _attempt_log(log_path, start).splitlines() if l.strip()]
   for line in reversed(lines):
     if line.startswith(("error:", "Error", "FATAL")) or re.match(r"\w+(Error|Exception): ", line):
       return line[:300]
@@ -941,13 +946,7 @@ def _trainer_stop_reason(log_path: str, start: int) -> str | None:
   '--time_limit reached'), from its last line; None if it logged none. A SIGTERM from scancel can
   reach the trainer before this task, which then never saw the signal itself."""
   from dpjax.train import STOPPED_REASON
-  try:
-    with open(log_path, "rb") as f:
-      f.seek(max(start, os.path.getsize(log_path) - 65536))
-      text = f.read().decode(errors="replace")
-  except OSError:
-    return None
-  found = STOPPED_REASON.findall(text)
+  found = STOPPED_REASON.findall(_attempt_log(log_path, start))
   return found[-1] if found else None
 
 
