@@ -211,7 +211,12 @@ def _field_help() -> dict[str, str]:
 
 
 def define_flags(flag_values=flags.FLAGS):
-  """One absl flag per TrainConfig field, with its default and documented meaning."""
+  """One absl flag per TrainConfig field, with its default and documented meaning.
+
+  Once per FlagValues: `python -m dpjax.train` loads train.py twice, as __main__ and as
+  dpjax.train (which dpjax.seeds imports), and both define the flags."""
+  if all(f.name in flag_values for f in dataclasses.fields(TrainConfig)):
+    return
   helps = _field_help()
   for f in dataclasses.fields(TrainConfig):
     name, default, text = f.name, f.default, helps.get(f.name, f.name)

@@ -1,11 +1,13 @@
 """Several seeds of one configuration trained as one vmapped program.
 
-  python -m dpjax.train --flagfile=experiments/pusht_quickstart.flags --workdir=runs/qs \
-      --seeds=0,1,2
+  python -m dpjax.train --flagfile=experiments/pusht_state.flags --down_dims=64,128 \
+      --workdir=runs/seeds --seeds=0,1,2
+  python -m launch.grid launch experiments/grids/pusht_horizons.json --vmap_seeds   # in a grid
 
-Small models leave an accelerator (or a CPU) mostly idle, so K seeds stacked along a leading axis
-and stepped by `jax.vmap` of the ordinary train step take much less than K times one seed's time
-(`python -m dpjax.bench --what=seeds` measures it). Each seed is exactly the run
+Small models leave an accelerator mostly idle, so K seeds stacked along a leading axis and stepped
+by `jax.vmap` of the ordinary train step take much less than K times one seed's time (`python -m
+dpjax.bench --what=seeds`: 4 seeds of a 64,128 U-Net in 1.17x one seed's step on an H100; on 2
+CPU cores, already busy with one seed, nothing is gained). Each seed is exactly the run
 `--seed=s --workdir=WORKDIR/seed_s` would be: its own episode split, normaliser, initialisation,
 data order and noise, and its checkpoints go to that workdir in the usual format, so `dpjax.eval`,
 `dpjax.policy.load`, grids and reports read it as a single run, and the single-run command can
@@ -25,6 +27,14 @@ def seed_workdir(workdir: str, seed: int) -> str:
   return os.path.join(workdir, f"seed_{seed}")
 
 
+def unsupported(cfg: config_lib.TrainConfig) -> str | None:
+  """Why `cfg` cannot be trained as vmapped seeds, or None (checked before any data is read)."""
+  from dpjax import policy as policy_lib
+  if policy_lib.image_keys(cfg.obs_keys):
+    return "--seeds does not handle image observations yet; train one --seed at a time"
+  return None
+
+
 def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) -> list[dict]:
   """Train every seed in `cfg.seeds`; returns each seed's final metrics (as `train.train`)."""
   import jax
@@ -34,8 +44,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   from dpjax import checkpoint, optim, policy as policy_lib, state as state_lib
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
-  from dpjax.train import (TrainingError, _StopRequest, check_resumed_dims, load_training_data,
-                           stopped_message)
+  from dpjax.train import (TrainingError, _MetricsWriter, _StopRequest, check_resumed_dims,
+                           load_training_data, stopped_message)
 
   # ============================================================================ setup
   cfg.check()
@@ -117,6 +127,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
       f"each) in one program, steps {start}->{cfg.num_steps}")
   stop = _StopRequest(time.time() + cfg.time_limit if cfg.time_limit > 0 else None)
   pending, finals = [], [dict(step=start) for _ in seeds]
+  writers = [_MetricsWriter(r.workdir) for r in runs]  # each seed's metrics.jsonl, as one run's
+  t_log, s_log = time.time(), start
   try:
     for step in range(start, cfg.num_steps):
       state, m = train_step(state, data, windows, n_windows)
@@ -134,8 +146,13 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
         raise TrainingError(f"loss became non-finite by step {done} for seeds "
                             f"{[s for s, b in zip(seeds, bad) if b]}; lower --lr or check data")
       lr = float(lr_fn(done - 1))
+      now = time.time()
+      rate = (done - s_log) / max(now - t_log, 1e-9)  # steps of all seeds together per second
+      t_log, s_log = now, done
       finals = [dict(step=done, loss=float(losses[:, i].mean()), lr=lr)
                 for i in range(len(seeds))]
+      for w, f in zip(writers, finals):
+        w.write(dict(f, steps_per_s=rate))
       if at_log:
         log(f"step {done}/{cfg.num_steps} loss per seed "
             + " ".join(f"{s}:{f['loss']:.4f}" for s, f in zip(seeds, finals)))
@@ -154,6 +171,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
     stop.restore()
     for c in ckpts:
       c.close()
+    for w in writers:
+      w.close()
   for f in finals:
     f["n_params"] = n_params
   with open(os.path.join(cfg.workdir, "seeds.json"), "w") as f:

@@ -1,6 +1,6 @@
 """Train a diffusion policy (or the BC baseline) on a dataset of demonstrations.
 
-    python -m dpjax.train --flagfile=experiments/pusht_state_cpu.flags --workdir=runs/pusht
+    python -m dpjax.train --flagfile=experiments/pusht_state.flags --workdir=runs/pusht_state
 
 A restarted run with the same --workdir resumes from its latest checkpoint and reaches the same
 result as an uninterrupted one: the step is folded into the RNG inside the jitted step, so data
@@ -531,10 +531,10 @@ class _MetricsWriter:
 def _train_from_flags() -> dict:
   cfg = config_lib.config_from_flags()
   if cfg.seeds:
-    from dpjax import policy as policy_lib, seeds
-    if policy_lib.image_keys(cfg.obs_keys):
-      raise ValueError("--seeds does not handle image observations yet; train one --seed at "
-                       "a time")
+    from dpjax import seeds
+    why = seeds.unsupported(cfg)
+    if why:
+      raise ValueError(why)
     return seeds.train_seeds(cfg)
   return train(cfg)
 
@@ -550,4 +550,7 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  # Run dpjax.train's main, not this __main__ copy's: dpjax.seeds raises dpjax.train's
+  # TrainingError, which must be the class main turns into a clean error.
+  from dpjax import train as _module
+  app.run(_module.main)

@@ -31,7 +31,15 @@ subprocesses whose output is appended to GRID_DIR/logs/NAME.log (a header line p
 Both executors run exactly that task (`python -m launch.grid run-task GRID_DIR INDEX`): the local
 one as N processes at a time (`--parallel`, GPUs assigned round-robin from `--devices` through
 CUDA_VISIBLE_DEVICES; every setting's first seed first, so later seeds hit the compilation
-cache), the SLURM one as one `sbatch --array` job over the runs still to do.
+cache), the SLURM one as one `sbatch --array` job over the tasks still to do.
+
+With `"vmap_seeds": true` in the spec (or `launch --vmap_seeds`), the runs of one setting that
+differ only in the seed axis are one task instead: `dpjax.train [flags] --seeds=0,1,2
+--workdir=GRID_DIR/runs/GROUP` trains them as one vmapped program (dpjax/seeds.py; worth it where a
+small model leaves the accelerator idle: 4 seeds in 1.17x one seed's step time on an H100), each
+seed in GRID_DIR/runs/GROUP/seed_<s>, then each is evaluated on its own; GROUP is the run name with
+`seeds=0-1-2` for the seed, and the group shares logs/GROUP.log. Every run keeps its own status,
+and a resumed group trains only its seeds that need it. Image policies cannot be vmapped yet.
 
 Status of a run, from its directory (nothing else needs to survive a crash):
   finished  eval.json exists (for the final checkpoint) and the last checkpoint's step == num_steps
@@ -60,6 +68,7 @@ GRID_DIR layout:
   manifest.json            spec, axes, runs (name, overrides, workdir, eval_dir, commands, status)
                            and the SLURM jobs; written atomically
   runs/NAME/               the run's --workdir (checkpoints/, best/, metrics.jsonl, config.json)
+                           (vmap_seeds: runs/GROUP/seed_<s>/, the same inside)
   runs/NAME/eval/eval.json its evaluation;   runs/NAME/status.json  its last attempt
   logs/NAME.log            every attempt of the run;   logs/slurm-JOB_TASK.out  SLURM's own
   slurm/submit-K.sbatch    the generated batch scripts
@@ -87,10 +96,13 @@ import time
 from typing import Any, Callable
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SPEC_KEYS = ("name", "doc", "base_flagfile", "flags", "axes", "coupled", "eval", "prepare")
+SPEC_KEYS = ("name", "doc", "base_flagfile", "flags", "axes", "coupled", "eval", "prepare",
+             "vmap_seeds")
 EVAL_KEYS = ("episodes", "flags", "checkpoint")
 RESERVED = {"workdir": "the grid sets --workdir=GRID_DIR/runs/NAME",
-            "flagfile": "name it as the spec's base_flagfile"}
+            "flagfile": "name it as the spec's base_flagfile",
+            "seeds": "make seed an axis; \"vmap_seeds\": true trains its values as one vmapped "
+                     "program"}
 EVAL_RESERVED = {"checkpoint": "the grid evaluates the run's workdir (eval.checkpoint: last|best)",
                  "out": "the grid writes GRID_DIR/runs/NAME/eval", "episodes": "use eval.episodes"}
 DEFAULT_EVAL = {"episodes": 100, "flags": {}, "checkpoint": "last"}
@@ -315,6 +327,15 @@ def load_spec(source, axes: str | None = None, cwd: str | None = None) -> dict:
     raise GridError(f"{where}: {both} are both fixed flags and axes")
   out["eval"] = _normalize_eval(spec.get("eval", {}), where)
   out["prepare"] = _normalize_prepare(spec.get("prepare") or [], where, cwd)
+  vmap = spec.get("vmap_seeds", False)
+  if not isinstance(vmap, bool):
+    raise GridError(f"{where}: 'vmap_seeds' is true or false, got {vmap!r}")
+  if vmap:  # only when on, so that the specs (and manifests) of grids without it are unchanged
+    if "seed" not in out["axes"] or any("seed" in g for g in out["coupled"]):
+      raise GridError(f"{where}: vmap_seeds trains the values of the 'seed' axis as one program, "
+                      f"so 'seed' must be an axis of its own (not coupled); axes: "
+                      f"{list(out['axes'])}")
+    out["vmap_seeds"] = True
   return out
 
 
@@ -409,10 +430,12 @@ class Run:
   num_steps: int
   train_cmd: tuple
   eval_cmd: tuple | None
+  task: str = ""  # the task that trains it: its own name, or its vmapped seed group's
 
   def to_json(self) -> dict:
     return {"index": self.index, "name": self.name, "overrides": self.overrides,
             "workdir": self.workdir, "eval_dir": self.eval_dir, "log": self.log,
+            "task": self.task or self.name,
             "num_steps": self.num_steps, "train_cmd": list(self.train_cmd),
             "eval_cmd": list(self.eval_cmd) if self.eval_cmd else None,
             "train_cmdline": shlex.join(self.train_cmd),
@@ -462,10 +485,23 @@ def expand(spec, grid_dir: str | None = None, python: str | None = None) -> list
     if name in names:
       raise GridError(f"runs {names[name]} and {overrides} get the same name {name!r}")
     names[name] = overrides
+    task, log = name, os.path.join(grid_dir, "logs", f"{name}.log")
     workdir = os.path.join(grid_dir, "runs", name)
-    eval_dir = os.path.join(workdir, "eval")
     train_cmd = (python, "-m", "dpjax.train", *base, *fixed,
                  *(flag_arg(k, v) for k, v in overrides.items()), f"--workdir={workdir}")
+    if spec.get("vmap_seeds"):
+      # The seeds of one setting are one task: `dpjax.train --seeds=...` into the group's
+      # directory, where each seed lands in its own workdir (dpjax/seeds.py), and one log.
+      from dpjax.seeds import seed_workdir
+      rest = {k: v for k, v in overrides.items() if k != "seed"}
+      task = run_name({**rest, "seeds": spec["axes"]["seed"]})
+      group_dir = os.path.join(grid_dir, "runs", task)
+      workdir, log = seed_workdir(group_dir, overrides["seed"]), os.path.join(
+          grid_dir, "logs", f"{task}.log")
+      train_cmd = (python, "-m", "dpjax.train", *base, *fixed,
+                   *(flag_arg(k, v) for k, v in rest.items()),
+                   flag_arg("seeds", spec["axes"]["seed"]), f"--workdir={group_dir}")
+    eval_dir = os.path.join(workdir, "eval")
     eval_cmd = None
     if spec["eval"] is not None:
       ev = spec["eval"]
@@ -479,10 +515,23 @@ def expand(spec, grid_dir: str | None = None, python: str | None = None) -> list
       if num_steps_default is None:
         num_steps_default = _base_config(spec).num_steps
       num_steps = num_steps_default
-    runs.append(Run(i, name, overrides, workdir, eval_dir,
-                    os.path.join(grid_dir, "logs", f"{name}.log"), int(num_steps), train_cmd,
-                    eval_cmd))
+    runs.append(Run(i, name, overrides, workdir, eval_dir, log, int(num_steps), train_cmd,
+                    eval_cmd, task))
   return runs
+
+
+def tasks(manifest: dict) -> list[dict]:
+  """The grid's tasks, in run order: {'index', 'name', 'runs'}. A task is one run, or with
+  vmap_seeds the runs of one setting (one per seed), trained by one program. Without vmap_seeds
+  task i is run i, so `run-task GRID_DIR I` and old manifests keep their meaning."""
+  out, by_name = [], {}
+  for run in manifest["runs"]:
+    name = run.get("task") or run["name"]
+    if name not in by_name:
+      by_name[name] = {"index": len(out), "name": name, "runs": []}
+      out.append(by_name[name])
+    by_name[name]["runs"].append(run)
+  return out
 
 
 def _train_flag_values(argv: list[str], where: str):
@@ -576,6 +625,10 @@ def check_runs(spec, runs: list[Run]) -> dict[str, str]:
   """
   spec = load_spec(spec)
   base_cfg = _base_config(spec)
+  if base_cfg.seeds:
+    seeds = ",".join(map(str, base_cfg.seeds))
+    raise GridError(f"{spec['name']}: the base flagfile sets --seeds={seeds}; in a grid, make "
+                    f"seed an axis (\"vmap_seeds\": true trains its values as one program)")
   _check_eval(spec)
   creates = [p["creates"] for p in spec["prepare"]]
   bad = {}
@@ -583,6 +636,9 @@ def check_runs(spec, runs: list[Run]) -> dict[str, str]:
     cfg = base_cfg.replace(**{k: tuple(v) if isinstance(v, list) else v
                               for k, v in run.overrides.items()})
     reason = _trainer_rejects(cfg)
+    if reason is None and spec.get("vmap_seeds"):
+      from dpjax import seeds
+      reason = seeds.unsupported(cfg)
     if reason is None and not os.path.exists(cfg.dataset):
       target = os.path.abspath(cfg.dataset)
       if not any(c == target or c.startswith(target + os.sep) for c in creates):
@@ -717,12 +773,19 @@ def _slurm_tasks(manifest: dict) -> dict[str, tuple[str, str]] | None:
       if "Invalid job id" in r.stderr:
         continue  # finished long ago and purged by the controller
       return None
+    names = _job_task_runs(job)
     for line in r.stdout.split():
       task, _, state = line.partition("|")
       jid, _, idx = task.partition("_")
-      if idx.isdigit() and int(idx) < len(job["runs"]):
-        out[job["runs"][int(idx)]] = (state, task)
+      if idx.isdigit() and int(idx) < len(names):
+        out.update({name: (state, task) for name in names[int(idx)]})
   return out
+
+
+def _job_task_runs(job: dict) -> list[list[str]]:
+  """The run names of each array task of a submitted job (jobs from before vmap_seeds list one
+  run per array task)."""
+  return job.get("tasks") or [[name] for name in job["runs"]]
 
 
 def _sacct_states(manifest: dict) -> dict[str, str]:
@@ -739,11 +802,12 @@ def _sacct_states(manifest: dict) -> dict[str, str]:
       return out
     if r.returncode != 0:
       return out
+    names = _job_task_runs(job)
     for line in r.stdout.split("\n"):
       task, _, state = line.partition("|")
       idx = task.partition("_")[2]
-      if idx.isdigit() and int(idx) < len(job["runs"]):
-        out[job["runs"][int(idx)]] = state.split()[0] if state else ""
+      if idx.isdigit() and int(idx) < len(names):
+        out.update({name: state.split()[0] if state else "" for name in names[int(idx)]})
   return out
 
 
@@ -856,10 +920,14 @@ def write_manifest(grid_dir: str, spec: dict, runs: list[Run], skipped: dict[str
       raise GridError(f"{grid_dir} holds grid {old['name']!r} with another spec (differs in "
                       f"{', '.join(diff)}); use another --grid_dir, or --force to adopt the new "
                       f"spec (runs of the same name are kept and resumed)")
-    kept = len({r["name"] for r in old["runs"]} & {r.name for r in runs})
-    gone = len({r["name"] for r in old["runs"]} - {r.name for r in runs})
+    workdirs = {r["name"]: r.get("workdir") for r in old["runs"]}
+    kept = sum(workdirs.get(r.name) == r.workdir for r in runs)
+    gone = len(set(workdirs) - {r.name for r in runs})
+    moved = sum(r.name in workdirs and workdirs[r.name] != r.workdir for r in runs)
     log(f"--force: adopting the new spec (differs in {', '.join(diff)}); {kept} runs kept, "
-        f"{len(runs) - kept} new, {gone} no longer in the grid (left on disk)")
+        f"{len(runs) - kept - moved} new, {gone} no longer in the grid (left on disk)"
+        + (f", {moved} in new directories that start over (vmap_seeds groups a setting's seeds "
+           f"in one directory; the old ones are left on disk)" if moved else ""))
   for sub in ("runs", "logs"):
     os.makedirs(os.path.join(grid_dir, sub), exist_ok=True)
   manifest = {
@@ -921,9 +989,11 @@ def _attempt_log(log_path: str, start: int) -> str:
 
 def _last_error(log_path: str, start: int) -> str:
   """The error line of the attempt that began at byte `start` of the log (what status shows)."""
-  lines = [l.strip() for l in _attempt_log(log_path, start).splitlines() if l.strip()]
+  lines = [l.strip() for l in _attempt_log(log_path, start).splitlines()
+           if l.strip() and not l.startswith("[grid ")]  # not the task's own "exit N" line
   for line in reversed(lines):
-    if line.startswith(("error:", "Error", "FATAL")) or re.match(r"\w+(Error|Exception): ", line):
+    if line.startswith(("error:", "Error", "FATAL")) or re.match(r"[\w.]+(Error|Exception): ",
+                                                                 line):
       return line[:300]
   return lines[-1][:300] if lines else ""
 
@@ -956,69 +1026,110 @@ def _prepare_cmd(cmd, python):
   return [python if i == 0 and c == "python" else c for i, c in enumerate(cmd)]
 
 
+def _train_batches(need: list[dict], before: dict, vmapped: bool) -> list[tuple[list, list]]:
+  """(runs, command) of each train stage: one per run, or with vmap_seeds one per group of the
+  task's seeds that are at the same step (all of them, unless some were lost or finished apart:
+  `--seeds` resumes only seeds that are at one step)."""
+  if not vmapped:
+    return [([r], list(r["train_cmd"])) for r in need]
+  by_step: dict = {}
+  for r in need:
+    by_step.setdefault(before[r["name"]]["step"], []).append(r)
+  out = []
+  for members in by_step.values():
+    cmd = [a for a in members[0]["train_cmd"] if not a.startswith("--seeds=")]
+    out.append((members, cmd[:-1] + [flag_arg("seeds", [r["overrides"]["seed"] for r in members]),
+                                     cmd[-1]]))
+  return out
+
+
 def run_task(grid_dir: str, index: int) -> int:
-  """Train (unless done) then evaluate (unless fresh) run `index`; returns the exit code."""
+  """Train (unless done) then evaluate (unless fresh) the runs of task `index`: one run, or with
+  vmap_seeds one setting's seeds, trained as one program and evaluated one by one. Returns the
+  exit code: 0, the first failed stage's, or 128 + the signal that stopped it."""
   grid_dir = os.path.abspath(grid_dir)
   manifest = load_manifest(grid_dir)
-  if not 0 <= index < len(manifest["runs"]):
-    raise GridError(f"run index {index} out of range: the grid has {len(manifest['runs'])} runs")
-  run = manifest["runs"][index]
+  all_tasks = tasks(manifest)
+  if not 0 <= index < len(all_tasks):
+    raise GridError(f"task index {index} out of range: the grid has {len(all_tasks)} tasks")
+  task = all_tasks[index]
+  runs, label = task["runs"], task["name"]
+  vmapped = bool(manifest["spec"].get("vmap_seeds"))
   forward = _Forward()
-  os.makedirs(run["workdir"], exist_ok=True)
-  os.makedirs(os.path.dirname(run["log"]), exist_ok=True)
+  for run in runs:
+    os.makedirs(run["workdir"], exist_ok=True)
+  log_path = runs[0]["log"]  # a task's runs share its log
+  os.makedirs(os.path.dirname(log_path), exist_ok=True)
   cwd, env, python = manifest["cwd"], _task_env(manifest), manifest["python"]
-  before = run_status(run)
-  if before["status"] == "finished":
-    print(f"{run['name']}: already finished")
+  before = {r["name"]: run_status(r) for r in runs}
+  todo = [r for r in runs if before[r["name"]]["status"] != "finished"]
+  if not todo:
+    print(f"{label}: already finished")
     return 0
-  prev = read_record(run)
   slurm_job = None
   if os.environ.get("SLURM_ARRAY_JOB_ID"):
     slurm_job = f"{os.environ['SLURM_ARRAY_JOB_ID']}_{os.environ.get('SLURM_ARRAY_TASK_ID')}"
-  rec = {"attempt": int(prev.get("attempt", 0)) + 1, "log": run["log"], "started": _now(),
-         "host": socket.gethostname(), "pid": os.getpid(), "slurm_job": slurm_job,
-         "devices": os.environ.get("CUDA_VISIBLE_DEVICES")}
-  if "eval_step" in prev:
-    rec["eval_step"] = prev["eval_step"]
-  record_path = os.path.join(run["workdir"], STATUS_FILE)
+  recs = {}
+  for r in todo:
+    prev = read_record(r)
+    recs[r["name"]] = {"attempt": int(prev.get("attempt", 0)) + 1, "log": log_path,
+                       "started": _now(), "host": socket.gethostname(), "pid": os.getpid(),
+                       "slurm_job": slurm_job, "devices": os.environ.get("CUDA_VISIBLE_DEVICES")}
+    if "eval_step" in prev:
+      recs[r["name"]]["eval_step"] = prev["eval_step"]
+  final = set()  # runs whose outcome this attempt has recorded
 
-  def record(state, **kw):
-    rec.update(kw, state=state)
-    if state != "running":
-      rec["ended"] = _now()
-    write_json_atomic(record_path, rec)
+  def record(members, state, **kw):
+    for r in members:
+      rec = recs[r["name"]]
+      rec.update(kw, state=state)
+      if state != "running":
+        rec["ended"] = _now()
+        final.add(r["name"])
+      write_json_atomic(os.path.join(r["workdir"], STATUS_FILE), rec)
 
-  with open(run["log"], "a", buffering=1) as logf:
+  def rest():
+    return [r for r in todo if r["name"] not in final]
+
+  rec0 = recs[todo[0]["name"]]
+  with open(log_path, "a", buffering=1) as logf:
     start = logf.tell()
 
     def say(msg):
       line = f"[grid {_now()}] {msg}"
       logf.write(line + "\n")
-      print(f"{run['name']}: {msg}", flush=True)
+      print(f"{label}: {msg}", flush=True)
 
-    logf.write(f"===== attempt {rec['attempt']} of {run['name']} at {rec['started']} on "
-               f"{rec['host']} (pid {rec['pid']}{', slurm job ' + slurm_job if slurm_job else ''}"
-               f"{', CUDA_VISIBLE_DEVICES=' + rec['devices'] if rec['devices'] else ''}); was "
-               f"{before['status']} at step {before['step']}/{run['num_steps']} =====\n")
+    was = "; ".join((f"{r['name']} " if vmapped else "") + f"{before[r['name']]['status']} at "
+                    f"step {before[r['name']]['step']}/{r['num_steps']}" for r in runs)
+    logf.write(f"===== attempt {max(r['attempt'] for r in recs.values())} of {label} at "
+               f"{rec0['started']} on {rec0['host']} (pid {rec0['pid']}"
+               f"{', slurm job ' + slurm_job if slurm_job else ''}"
+               f"{', CUDA_VISIBLE_DEVICES=' + rec0['devices'] if rec0['devices'] else ''}); was "
+               f"{was} =====\n")
 
-    def stage(name, cmd) -> int | None:
-      """Run one stage; None if it succeeded, else the task's exit code (recorded)."""
+    def stage(name, cmd, members) -> int | None:
+      """Run one stage for `members`; None if it succeeded, else its exit code (recorded: a stop
+      is recorded for every run of the task still open, a failure for the members)."""
       if forward.signum is not None:
-        record("stopped", stage=name, reason=signal.Signals(forward.signum).name)
+        record(rest(), "stopped", stage=name, reason=signal.Signals(forward.signum).name)
         return 128 + forward.signum
-      record("running", stage=name)
+      record(members, "running", stage=name)
       say(f"{name}: {shlex.join(cmd)}")
-      t0 = time.time()
+      t0, at = time.time(), logf.tell()
       rc = forward.run(cmd, cwd, env, logf)
       say(f"{name}: exit {rc} after {time.time() - t0:.0f} s")
       signum = forward.signum or _stopping_signal(rc)
       if signum is not None:
-        record("stopped", stage=name, exit_code=rc, reason=signal.Signals(signum).name)
+        record(rest(), "stopped", stage=name, exit_code=rc, reason=signal.Signals(signum).name)
         return 128 + signum
       if rc != 0:
-        record("failed", stage=name, exit_code=rc, error=_last_error(run["log"], start))
+        record(members, "failed", stage=name, exit_code=rc, error=_last_error(log_path, at))
         return rc if rc > 0 else 128 - rc
       return None
+
+    def nothing_left() -> bool:
+      return not rest()  # a stop closes every open run; a failure only the stage's
 
     for step in manifest["spec"].get("prepare") or []:
       if os.path.exists(step["creates"]):
@@ -1026,43 +1137,55 @@ def run_task(grid_dir: str, index: int) -> int:
       with _locked(os.path.join(grid_dir, ".prepare.lock")):
         if os.path.exists(step["creates"]):  # another task made it while this one waited
           continue
-        rc = stage("prepare", _prepare_cmd(step["command"], python))
-        if rc is not None:
+        rc = stage("prepare", _prepare_cmd(step["command"], python), todo)
+        if rc is not None:  # recorded for every run of the task
           return rc
         if not os.path.exists(step["creates"]):
-          record("failed", stage="prepare", exit_code=0,
+          record(todo, "failed", stage="prepare", exit_code=0,
                  error=f"the prepare step did not create {step['creates']}")
-          say(rec["error"])
+          say(rec0["error"])
           return 1
 
-    trained_now = False
-    if before["step"] is None or before["step"] < run["num_steps"]:
-      rc = stage("train", run["train_cmd"])
-      if rc is not None:
-        return rc
-      trained_now = True
-    step = latest_step(run["workdir"])
-    if step is None or step < run["num_steps"]:
-      why = _trainer_stop_reason(run["log"], start) or "no reason logged"
-      record("stopped", stage="train", exit_code=0,
-             reason=f"training stopped at step {step}/{run['num_steps']}: {why}")
-      say(rec["reason"] + "; launch again to resume")
-      return 0
-    if run.get("eval_cmd"):
-      summary = os.path.join(run["eval_dir"], "eval.json")
-      if trained_now or rec.get("eval_step") != step or not os.path.exists(summary):
-        with contextlib.suppress(FileNotFoundError):
-          os.remove(summary)  # a stale result must not outlive a failed re-evaluation
-        rc = stage("eval", run["eval_cmd"])
-        if rc is not None:
-          return rc
-        if not os.path.exists(summary):
-          record("failed", stage="eval", exit_code=0, error=f"eval wrote no {summary}")
-          say(rec["error"])
-          return 1
-    record("finished", stage="done", eval_step=step, exit_code=0)
-    say(f"finished at step {step}")
-  return 0
+    result, trained_now = 0, set()
+    need = [r for r in todo if before[r["name"]]["step"] is None
+            or before[r["name"]]["step"] < r["num_steps"]]
+    for members, cmd in _train_batches(need, before, vmapped):
+      rc = stage("train", cmd, members)
+      if rc is None:
+        trained_now |= {r["name"] for r in members}
+        continue
+      if nothing_left():
+        return result or rc
+      result = result or rc
+    who = (lambda r: f"{r['name']}: ") if vmapped else (lambda r: "")
+    for r in rest():
+      rec = recs[r["name"]]
+      step = latest_step(r["workdir"])
+      if step is None or step < r["num_steps"]:
+        why = _trainer_stop_reason(log_path, start) or "no reason logged"
+        record([r], "stopped", stage="train", exit_code=0,
+               reason=f"training stopped at step {step}/{r['num_steps']}: {why}")
+        say(who(r) + rec["reason"] + "; launch again to resume")
+        continue
+      if r.get("eval_cmd"):
+        summary = os.path.join(r["eval_dir"], "eval.json")
+        if r["name"] in trained_now or rec.get("eval_step") != step or not os.path.exists(summary):
+          with contextlib.suppress(FileNotFoundError):
+            os.remove(summary)  # a stale result must not outlive a failed re-evaluation
+          rc = stage("eval", r["eval_cmd"], [r])
+          if rc is not None:
+            if nothing_left():
+              return result or rc
+            result = result or rc
+            continue  # the task's other runs are evaluated all the same
+          if not os.path.exists(summary):
+            record([r], "failed", stage="eval", exit_code=0, error=f"eval wrote no {summary}")
+            say(who(r) + rec["error"])
+            result = result or 1
+            continue
+      record([r], "finished", stage="done", eval_step=step, exit_code=0)
+      say(f"{who(r)}finished at step {step}")
+  return result
 
 
 # ============================================================================ executors
@@ -1071,7 +1194,8 @@ def _todo(rows: list[dict]) -> list[str]:
 
 
 def compile_order(todo: list[dict]) -> list[dict]:
-  """The runs with every setting's first seed first, then the second seeds, and so on.
+  """The runs (or tasks: by their first run) with every setting's first seed first, then the
+  second seeds, and so on. (Vmapped seeds are one task per setting: the order stays.)
 
   Runs that differ only in the seed compile the same programs, so once the first of them has
   compiled, the others load them from the grid's persistent compilation cache; started side by
@@ -1079,14 +1203,22 @@ def compile_order(todo: list[dict]) -> list[dict]:
   went to compiling, with six runs compiling together.)"""
   rank, seen = {}, {}
   for r in todo:
-    key = json.dumps({k: v for k, v in r["overrides"].items() if k != "seed"}, sort_keys=True)
+    first = r["runs"][0] if "runs" in r else r
+    key = json.dumps({k: v for k, v in first["overrides"].items() if k != "seed"}, sort_keys=True)
     rank[r["name"]] = seen[key] = seen.get(key, -1) + 1
   return sorted(todo, key=lambda r: rank[r["name"]])  # stable: spec order within a rank
 
 
+def todo_tasks(manifest: dict, rows: list[dict]) -> list[dict]:
+  """The tasks with a run still to do (not finished, running or queued)."""
+  names = set(_todo(rows))
+  return [t for t in tasks(manifest) if any(r["name"] in names for r in t["runs"])]
+
+
 def run_local(grid_dir: str, manifest: dict, todo: list[dict], parallel: int,
               devices: list[str], log=print) -> int:
-  """Run the tasks as `parallel` processes at a time; Ctrl-C/SIGTERM stops them cleanly."""
+  """Run the tasks (`todo_tasks`) as `parallel` processes at a time; Ctrl-C/SIGTERM stops them
+  cleanly."""
   stop = {"signum": None}
 
   def on_signal(signum, frame):
@@ -1099,20 +1231,20 @@ def run_local(grid_dir: str, manifest: dict, todo: list[dict], parallel: int,
   try:
     while running or (queue and stop["signum"] is None):
       while queue and free and stop["signum"] is None:
-        run, slot = queue.pop(0), free.pop(0)
+        task, slot = queue.pop(0), free.pop(0)
         env = _task_env(manifest)
         where = ""
         if devices:
           env["CUDA_VISIBLE_DEVICES"] = devices[slot % len(devices)]
           where = f" [CUDA_VISIBLE_DEVICES={env['CUDA_VISIBLE_DEVICES']}]"
-        errf = open(run["log"], "a")
+        errf = open(task["runs"][0]["log"], "a")
         proc = subprocess.Popen([sys.executable, "-m", "launch.grid", "run-task", grid_dir,
-                                 str(run["index"])], cwd=manifest["cwd"], env=env,
+                                 str(task["index"])], cwd=manifest["cwd"], env=env,
                                 stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=errf,
                                 start_new_session=True)  # Ctrl-C reaches it only through us
         errf.close()
-        running[proc] = (run, slot, time.time())
-        log(f"[{done + len(running)}/{len(todo)}] start {run['name']}{where}")
+        running[proc] = (task, slot, time.time())
+        log(f"[{done + len(running)}/{len(todo)}] start {task['name']}{where}")
       if stop["signum"] is not None:
         for proc in running:
           if proc.poll() is None and proc.pid not in signalled:
@@ -1120,14 +1252,15 @@ def run_local(grid_dir: str, manifest: dict, todo: list[dict], parallel: int,
             signalled.add(proc.pid)
       time.sleep(0.2)
       for proc in [p for p in running if p.poll() is not None]:
-        run, slot, t0 = running.pop(proc)
+        task, slot, t0 = running.pop(proc)
         free.append(slot)
         free.sort()
         done += 1
-        st = run_status(run)
-        how = st["status"] + (f": {st['detail']}" if st["detail"] else "")
-        extra = f" (log {run['log']})" if st["status"] == "failed" else ""
-        log(f"[{done}/{len(todo)}] {run['name']}: {how} after {time.time() - t0:.0f} s{extra}")
+        for run in task["runs"]:
+          st = run_status(run)
+          how = st["status"] + (f": {st['detail']}" if st["detail"] else "")
+          extra = f" (log {run['log']})" if st["status"] == "failed" else ""
+          log(f"[{done}/{len(todo)}] {run['name']}: {how} after {time.time() - t0:.0f} s{extra}")
   finally:
     for s, h in old.items():
       signal.signal(s, h)
@@ -1162,8 +1295,9 @@ class SlurmOptions:
 
 
 def slurm_script(manifest: dict, todo: list[dict], opts: SlurmOptions) -> str:
-  """A batch script whose array task i runs the i-th run still to do (the map is in the script,
-  so a task that starts before the manifest records the job id still finds its run)."""
+  """A batch script whose array task i runs the i-th grid task still to do (`todo_tasks`; the
+  map is in the script, so a task that starts before the manifest records the job id still finds
+  its runs)."""
   grid_dir, k = manifest["grid_dir"], len(todo)
   array = f"0-{k - 1}" + (f"%{opts.max_running}" if opts.max_running else "")
   lines = ["#!/bin/bash", f"#SBATCH --job-name=grid-{manifest['name']}", f"#SBATCH --array={array}",
@@ -1175,10 +1309,10 @@ def slurm_script(manifest: dict, todo: list[dict], opts: SlurmOptions) -> str:
   if opts.time:
     # SIGTERM to this shell (the task, after exec) 90 s before the limit: the trainer checkpoints.
     lines.append("#SBATCH --signal=B:TERM@90")
-  lines += [f"# grid {manifest['name']}: {k} runs, array task -> run index in "
+  lines += [f"# grid {manifest['name']}: {k} tasks, array task -> grid task index in "
             f"{grid_dir}/{MANIFEST}"]
-  lines += [f"#   {i}: run {r['index']} {r['name']}" for i, r in enumerate(todo)]
-  lines += [f"RUNS=({' '.join(str(r['index']) for r in todo)})",
+  lines += [f"#   {i}: task {t['index']} {t['name']}" for i, t in enumerate(todo)]
+  lines += [f"RUNS=({' '.join(str(t['index']) for t in todo)})",
             f"export PYTHONPATH={shlex.quote(ROOT)}${{PYTHONPATH:+:$PYTHONPATH}}",
             f"exec {shlex.quote(sys.executable)} -m launch.grid run-task {shlex.quote(grid_dir)} "
             f"\"${{RUNS[$SLURM_ARRAY_TASK_ID]}}\"", ""]
@@ -1206,7 +1340,8 @@ def submit_slurm(grid_dir: str, manifest: dict, todo: list[dict], opts: SlurmOpt
   if r.returncode != 0:
     raise GridError(f"sbatch failed (exit {r.returncode}): {(r.stderr or r.stdout).strip()}")
   job_id = r.stdout.strip().split(";")[0]
-  job = {"job_id": job_id, "script": path, "runs": [t["name"] for t in todo],
+  job = {"job_id": job_id, "script": path, "runs": [r["name"] for t in todo for r in t["runs"]],
+         "tasks": [[r["name"] for r in t["runs"]] for t in todo],
          "indexes": [t["index"] for t in todo], "submitted": _now(), "sbatch": cmd}
   update_manifest(grid_dir, lambda m: m.setdefault("slurm_jobs", []).append(job))
   log(f"submitted SLURM job {job_id}: {len(todo)} array tasks (script {path}, logs "
@@ -1230,8 +1365,10 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
            executor: str = "local", parallel: int = 0, devices: list[str] | None = None,
            dry_run: bool = False, force: bool = False, skip_invalid: bool = False,
            compile_cache: str = "", python: str | None = None,
-           slurm: SlurmOptions | None = None, log=print) -> int:
-  """Validate, write the manifest, and run (local) or submit (slurm) every run not finished."""
+           slurm: SlurmOptions | None = None, vmap_seeds: bool = False, log=print) -> int:
+  """Validate, write the manifest, and run (local) or submit (slurm) every run not finished.
+
+  `vmap_seeds` turns the spec's vmap_seeds on (it is part of the spec: a grid directory keeps it)."""
   if executor not in ("local", "slurm"):
     raise GridError(f"unknown executor {executor!r}; use local or slurm")
   cwd = os.getcwd()
@@ -1247,6 +1384,8 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
     spec_source = source
   with _chdir(cwd):
     spec = load_spec(spec_source, axes)
+    if vmap_seeds and not spec.get("vmap_seeds"):
+      spec = load_spec(dict(spec, vmap_seeds=True))
     grid_dir = os.path.abspath(grid_dir or default_grid_dir(spec))
     python = python or sys.executable
     runs = expand(spec, grid_dir, python)
@@ -1288,8 +1427,10 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
     if not dry_run:
       update_manifest(grid_dir, lambda m: _snapshot_statuses(m, rows))
     names = set(_todo(rows))
-    todo = [r for r in manifest["runs"] if r["name"] in names]
-    log(f"grid {spec['name']}: {len(rows)} runs ({_counts(rows)}) -> {len(todo)} to do "
+    todo = todo_tasks(manifest, rows)
+    n_todo = sum(len(t["runs"]) for t in todo)
+    grouped = f" in {len(todo)} vmapped seed groups" if spec.get("vmap_seeds") else ""
+    log(f"grid {spec['name']}: {len(rows)} runs ({_counts(rows)}) -> {n_todo} to do{grouped} "
         f"[{executor}] in {grid_dir}")
     if dry_run:
       for r in manifest["runs"]:
@@ -1403,6 +1544,9 @@ def _parser() -> argparse.ArgumentParser:
   lp.add_argument("--compile_cache", default="",
                   help="JAX compilation cache dir (default GRID_DIR/jax_cache; 'none': off)")
   lp.add_argument("--python", default="", help="interpreter for the tasks (default: this one)")
+  lp.add_argument("--vmap_seeds", action="store_true",
+                  help="train each setting's seeds as one vmapped program (the spec's "
+                       "vmap_seeds; needs a seed axis)")
   for name, kind in (("partition", str), ("time", str), ("gres", str), ("cpus_per_task", int),
                      ("mem", str), ("sbatch_args", str)):
     lp.add_argument(f"--{name}", type=kind, default=kind(), help=f"slurm: sbatch --{name}")
@@ -1440,7 +1584,7 @@ def main(argv: list[str] | None = None) -> int:
                           sbatch_args=args.sbatch_args)
       return launch(args.source, args.grid_dir or None, args.axes, args.executor, args.parallel,
                     devices, args.dry_run, args.force, args.skip_invalid, args.compile_cache,
-                    args.python or None, opts)
+                    args.python or None, opts, args.vmap_seeds)
     if args.command == "status":
       return status(args.grid_dir, args.json)
     if args.command == "cancel":

@@ -128,6 +128,61 @@ def test_coupled_axes_vary_together_and_the_cli_syntax_matches(tmp_path):
     grid.expand(_tiny(tmp_path, axes={"seed": [0, 0]}))
 
 
+def test_vmap_seeds_groups_a_settings_seeds_into_one_task(tmp_path):
+  g = str(tmp_path / "G")
+  spec = grid.load_spec(_tiny(tmp_path, axes={"n_obs": [1, 2], "seed": [0, 1, 2]},
+                              vmap_seeds=True))
+  runs = grid.expand(spec, g)
+  assert [r.name for r in runs[:3]] == ["n_obs=1,seed=0", "n_obs=1,seed=1", "n_obs=1,seed=2"]
+  group = os.path.join(g, "runs", "n_obs=1,seeds=0-1-2")
+  assert [r.workdir for r in runs[:3]] == [os.path.join(group, f"seed_{s}") for s in range(3)]
+  assert runs[1].eval_dir == os.path.join(group, "seed_1", "eval")
+  assert {r.log for r in runs[:3]} == {os.path.join(g, "logs", "n_obs=1,seeds=0-1-2.log")}
+  assert runs[1].train_cmd == runs[0].train_cmd
+  assert {"--n_obs=1", "--seeds=0,1,2", f"--workdir={group}"} <= set(runs[0].train_cmd)
+  assert not any(a.startswith("--seed=") for a in runs[0].train_cmd)
+  assert f"--checkpoint={group}/seed_2/checkpoints" in runs[2].eval_cmd
+  m = grid.write_manifest(g, spec, runs, {}, False, sys.executable, {}, log=lambda *a: None)
+  ts = grid.tasks(m)
+  assert [(t["index"], t["name"], [r["name"] for r in t["runs"]]) for t in ts] == [
+      (0, "n_obs=1,seeds=0-1-2", ["n_obs=1,seed=0", "n_obs=1,seed=1", "n_obs=1,seed=2"]),
+      (1, "n_obs=2,seeds=0-1-2", ["n_obs=2,seed=0", "n_obs=2,seed=1", "n_obs=2,seed=2"])]
+  # Without vmap_seeds, task i is run i (what old manifests and `run-task GRID I` meant).
+  plain = grid.load_spec(_tiny(tmp_path, axes={"seed": [0, 1]}))
+  assert "vmap_seeds" not in plain  # so that existing grids' specs are unchanged
+  pm = grid.write_manifest(str(tmp_path / "P"), plain, grid.expand(plain, str(tmp_path / "P")),
+                           {}, False, sys.executable, {}, log=lambda *a: None)
+  assert [(t["index"], [r["index"] for r in t["runs"]]) for t in grid.tasks(pm)] == [(0, [0]),
+                                                                                   (1, [1])]
+  # A resumed group trains only the seeds that need it, in one program per step they are at.
+  before = {"a": {"step": 1}, "b": {"step": None}, "c": {"step": 1}}
+  need = [dict(m["runs"][i], name=n) for i, n in enumerate("abc")]
+  batches = grid._train_batches(need, before, True)
+  assert [[r["name"] for r in rs] for rs, _ in batches] == [["a", "c"], ["b"]]
+  assert "--seeds=0,2" in batches[0][1] and batches[0][1][-1] == f"--workdir={group}"
+  assert "--seeds=1" in batches[1][1] and not any(a == "--seeds=0,1,2" for a in batches[1][1])
+
+  with pytest.raises(grid.GridError, match="'seed' must be an axis of its own"):
+    grid.load_spec(_tiny(tmp_path, axes={"lr": [1e-3]}, vmap_seeds=True))
+  with pytest.raises(grid.GridError, match="'seed' must be an axis of its own"):
+    grid.load_spec(_tiny(tmp_path, axes={"lr": [1e-3, 2e-3], "seed": [0, 1]},
+                         coupled=[["lr", "seed"]], vmap_seeds=True))
+  with pytest.raises(grid.GridError, match="'vmap_seeds' is true or false"):
+    grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, vmap_seeds="yes"))
+  with pytest.raises(grid.GridError, match="--seeds cannot be set in a grid.*make seed an axis"):
+    grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, flags={"seeds": [0, 1]}))
+  (tmp_path / "seeds.flags").write_text(TINY_FLAGS + f"--dataset={tmp_path / 'data'}\n"
+                                        "--seeds=0,1\n")
+  with pytest.raises(grid.GridError, match="base flagfile sets --seeds=0,1"):
+    grid.check_runs(_tiny(tmp_path, base_flagfile=str(tmp_path / "seeds.flags"),
+                          axes={"lr": [1e-3]}), [])
+  # The trainer's own refusal of image observations under --seeds, made at launch.
+  image = grid.load_spec(_tiny(tmp_path, axes={"seed": [0, 1]}, vmap_seeds=True,
+                               flags={"obs_keys": ["image", "state"]}))
+  bad = grid.check_runs(image, grid.expand(image, str(tmp_path / "I")))
+  assert set(bad) == {"seed=0", "seed=1"} and all("image observations" in v for v in bad.values())
+
+
 def test_local_order_puts_each_settings_first_seed_first():
   runs = [{"name": f"lr={lr},seed={s}", "overrides": {"lr": lr, "seed": s}}
           for lr in (1, 2) for s in (0, 1, 2)]
@@ -216,7 +271,7 @@ def test_slurm_script_maps_array_tasks_to_the_runs_left(tmp_path):
   spec = grid.load_spec(_tiny(tmp_path, axes={"seed": [0, 1, 2, 3]}))
   m = grid.write_manifest(g, spec, grid.expand(spec, g), {}, False, sys.executable, {},
                           log=lambda *a: None)
-  todo = [m["runs"][1], m["runs"][3]]
+  todo = [grid.tasks(m)[1], grid.tasks(m)[3]]
   opts = grid.SlurmOptions(partition="gpu", time="1:00:00", gres="gpu:1", cpus_per_task=8,
                            mem="32G", max_running=1)
   script = grid.slurm_script(m, todo, opts)
@@ -377,6 +432,61 @@ def test_local_grid_runs_then_skips_reevaluates_and_resumes(tmp_path, jax_cache)
   assert all(r["log"].startswith(str(moved)) and os.path.exists(r["log"]) for r in after)
   header = grid.format_status(grid.load_manifest(str(moved)), after, str(moved)).splitlines()[0]
   assert f"({moved}, launched in {g})" in header, header
+
+
+def test_vmapped_seeds_train_as_one_program_and_resume_apart(tmp_path, jax_cache):
+  spec = _tiny(tmp_path, axes={"seed": [0, 1]})
+  _write_spec(tmp_path, spec)
+  g = tmp_path / "G"
+  env = _fast_env(jax_cache)
+  r = _cli(["launch", "spec.json", f"--grid_dir={g}", "--vmap_seeds"], cwd=str(tmp_path),
+           env=env)
+  assert r.returncode == 0, r.stdout + r.stderr
+  assert "-> 2 to do in 1 vmapped seed groups" in r.stdout, r.stdout
+  m = grid.load_manifest(str(g))
+  assert m["spec"]["vmap_seeds"] is True
+  assert [row["status"] for row in grid.grid_status(str(g))] == ["finished", "finished"]
+  log = str(g / "logs" / "seeds=0-1.log")
+  (section,) = _attempts(log)
+  trains = [l for l in section.splitlines() if "] train: " in l and " -m dpjax.train " in l]
+  assert len(trains) == 1 and "--seeds=0,1" in trains[0], trains
+  assert "training 2 seeds [0, 1]" in section
+  assert section.count("] eval: exit 0") == 2 and section.count("finished at step 2") == 2
+  params = []
+  for i, run in enumerate(m["runs"]):
+    assert run["workdir"] == str(g / "runs" / "seeds=0-1" / f"seed_{i}")
+    assert grid.latest_step(run["workdir"]) == 2 and grid.read_record(run)["state"] == "finished"
+    with open(os.path.join(run["workdir"], "config.json")) as f:
+      assert json.load(f)["seed"] == i
+    with open(os.path.join(run["eval_dir"], "eval.json")) as f:
+      assert len(json.load(f)["episodes"]["score"]) == 2
+    params.append(open(os.path.join(run["workdir"], "metrics.jsonl")).read())
+  assert params[0] != params[1]  # two seeds, two losses: not one run written twice
+
+  # Seed 1 is cut back to its step-1 checkpoint (a kill between its checkpoints). Only seed 1
+  # trains (resumed alone, `--seeds=1`) and is evaluated; finished seed 0 is left as it was.
+  seed0, seed1 = m["runs"]
+  shutil.rmtree(os.path.join(seed1["workdir"], "checkpoints", "2"))
+  record0 = grid.read_record(seed0)
+  r = _cli(["launch", str(g)], cwd=ROOT, env=env)
+  assert r.returncode == 0, r.stdout + r.stderr
+  last = _attempts(log)[-1]
+  assert "was seed=0 finished at step 2/2; seed=1 partial at step 1/2" in last, last[:300]
+  trains = [l for l in last.splitlines() if "] train: " in l and " -m dpjax.train " in l]
+  assert len(trains) == 1 and "--seeds=1 " in trains[0] + " " and "--seeds=0" not in trains[0]
+  assert "resumed 1 seeds" in last and last.count("] eval: exit 0") == 1
+  assert open(os.path.join(seed0["workdir"], "metrics.jsonl")).read() == params[0]
+  assert grid.read_record(seed0) == record0 and grid.read_record(seed1)["attempt"] == 2
+  assert [row["status"] for row in grid.grid_status(str(g))] == ["finished", "finished"]
+  with pytest.raises(grid.GridError, match="task index 1 out of range: the grid has 1 tasks"):
+    grid.run_task(str(g), 1)
+
+  import csv
+  from dpjax import report
+  report.report(str(g))
+  with open(g / "report" / "report.csv") as f:
+    (row,) = list(csv.DictReader(f))
+  assert int(row["n_seeds"]) == 2, row
 
 
 def test_a_failing_run_is_failed_with_exit_code_and_error(tmp_path):
