@@ -8,8 +8,9 @@ Small models leave an accelerator mostly idle, so K seeds stacked along a leadin
 by `jax.vmap` of the ordinary train step take much less than K times one seed's time (`python -m
 dpjax.bench --what=seeds`: 4 seeds of a 64,128 U-Net in 1.17x one seed's step on an H100; on 2
 CPU cores, already busy with one seed, nothing is gained). Each seed is exactly the run
-`--seed=s --workdir=WORKDIR/seed_s` would be: its own episode split, normaliser, initialisation,
-data order and noise, and its checkpoints go to that workdir in the usual format, so `dpjax.eval`,
+`--seed=s --workdir=WORKDIR/seed_s` would be, less validation and in-loop evaluation (so no best/
+checkpoint): its own episode split, normaliser, initialisation, data order and noise, and its
+checkpoints and metrics.jsonl go to that workdir in the usual format, so `dpjax.eval`,
 `dpjax.policy.load`, grids and reports read it as a single run, and the single-run command can
 resume it. Window tables of different lengths are padded to one shape; each seed samples only
 its own rows.
@@ -56,6 +57,9 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
     raise ValueError("--workdir and --dataset are required")
   if cfg.eval_env:
     log("note: --seeds trains without in-loop evaluation; evaluate each WORKDIR/seed_<s> after")
+  if cfg.val_ratio > 0 and cfg.val_every > 0:
+    log("note: --seeds computes no validation loss and keeps no best/ checkpoint (the episodes "
+        "of --val_ratio are still held out); evaluate the last checkpoint")
   runs = [cfg.replace(seed=s, seeds=(), eval_env="", workdir=seed_workdir(cfg.workdir, s))
           for s in seeds]
   for r in runs:

@@ -335,6 +335,9 @@ def load_spec(source, axes: str | None = None, cwd: str | None = None) -> dict:
       raise GridError(f"{where}: vmap_seeds trains the values of the 'seed' axis as one program, "
                       f"so 'seed' must be an axis of its own (not coupled); axes: "
                       f"{list(out['axes'])}")
+    if out["eval"] is not None and out["eval"]["checkpoint"] == "best":
+      raise GridError(f"{where}: vmapped seeds keep no best/ checkpoint (dpjax.train --seeds "
+                      f"runs no validation or in-loop evaluation); use eval.checkpoint 'last'")
     out["vmap_seeds"] = True
   return out
 

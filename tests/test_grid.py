@@ -167,6 +167,9 @@ def test_vmap_seeds_groups_a_settings_seeds_into_one_task(tmp_path):
   with pytest.raises(grid.GridError, match="'seed' must be an axis of its own"):
     grid.load_spec(_tiny(tmp_path, axes={"lr": [1e-3, 2e-3], "seed": [0, 1]},
                          coupled=[["lr", "seed"]], vmap_seeds=True))
+  with pytest.raises(grid.GridError, match="keep no best/ checkpoint.*'last'"):
+    grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, vmap_seeds=True,
+                         eval=dict(TINY_EVAL, checkpoint="best")))
   with pytest.raises(grid.GridError, match="'vmap_seeds' is true or false"):
     grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, vmap_seeds="yes"))
   with pytest.raises(grid.GridError, match="--seeds cannot be set in a grid.*make seed an axis"):
