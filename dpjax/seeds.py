@@ -8,9 +8,10 @@ Small models leave an accelerator mostly idle, so K seeds stacked along a leadin
 by `jax.vmap` of the ordinary train step take much less than K times one seed's time (`python -m
 dpjax.bench --what=seeds`: 4 seeds of a 64,128 U-Net in 1.17x one seed's step on an H100; on 2
 CPU cores, already busy with one seed, nothing is gained). Each seed is exactly the run
-`--seed=s --workdir=WORKDIR/seed_s` would be, less validation and in-loop evaluation (so no best/
-checkpoint): its own episode split, normaliser, initialisation, data order and noise, and its
-checkpoints and metrics.jsonl go to that workdir in the usual format, so `dpjax.eval`,
+`--seed=s --workdir=WORKDIR/seed_s` would be, less in-loop evaluation (--eval_env; best/ is kept
+by validation loss instead): its own episode split, normaliser, initialisation, data order, noise
+and validation batches, and its checkpoints and metrics.jsonl go to that workdir in the usual
+format, so `dpjax.eval`,
 `dpjax.policy.load`, grids and reports read it as a single run, and the single-run command can
 resume it. Window tables of different lengths are padded to one shape; each seed samples only
 its own rows.
@@ -26,6 +27,15 @@ from dpjax import config as config_lib
 
 def seed_workdir(workdir: str, seed: int) -> str:
   return os.path.join(workdir, f"seed_{seed}")
+
+
+def _stack_padded(tables):
+  """Window tables of different lengths as one [seeds, max rows, ...] array; the padding repeats
+  a seed's first row and is never sampled (make_batch's n_windows)."""
+  import numpy as np
+  pad = max(len(t) for t in tables)
+  return np.stack([np.concatenate([t, np.repeat(t[:1], pad - len(t), 0)])
+                   for t in tables]).astype(np.int32)
 
 
 def unsupported(cfg: config_lib.TrainConfig) -> str | None:
@@ -56,10 +66,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   if not cfg.workdir or not cfg.dataset:
     raise ValueError("--workdir and --dataset are required")
   if cfg.eval_env:
-    log("note: --seeds trains without in-loop evaluation; evaluate each WORKDIR/seed_<s> after")
-  if cfg.val_ratio > 0 and cfg.val_every > 0:
-    log("note: --seeds computes no validation loss and keeps no best/ checkpoint (the episodes "
-        "of --val_ratio are still held out); evaluate the last checkpoint")
+    log("note: --seeds trains without in-loop evaluation (best/ is kept by validation loss); "
+        "evaluate each WORKDIR/seed_<s> after")
   runs = [cfg.replace(seed=s, seeds=(), eval_env="", workdir=seed_workdir(cfg.workdir, s))
           for s in seeds]
   for r in runs:
@@ -84,14 +92,17 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
       normalizers.append(Normalizer.from_dict(meta["normalizer"]))
   obs_dim, action_dim = datas[0].obs_all.shape[-1], datas[0].act_all.shape[-1]
   n_windows = np.array([len(d.train_windows) for d in datas], np.int32)
-  pad = int(n_windows.max())
-  windows = np.stack([np.concatenate([d.train_windows, np.repeat(d.train_windows[:1],
-                                                                 pad - len(d.train_windows), 0)])
-                      for d in datas]).astype(np.int32)
+  windows = _stack_padded([d.train_windows for d in datas])
   data = {"obs": np.stack([n.normalize("obs", d.obs_all) for n, d in zip(normalizers, datas)]),
           "action": np.stack([n.normalize("action", d.act_all)
                               for n, d in zip(normalizers, datas)])}
   data, windows, n_windows = jax.device_put((data, windows, n_windows))
+  n_val = np.array([len(d.val_windows) for d in datas], np.int32)
+  if cfg.val_every and 0 < n_val.min():
+    val_windows = jax.device_put(_stack_padded([d.val_windows for d in datas]))
+    n_val = jax.device_put(n_val)
+  else:  # no held-out windows (--val_ratio=0), as a single run: no validation, no best/
+    val_windows = None
 
   # ============================================================================ model
   # The loss sees normalised data only, so one policy (seed 0's normaliser) serves every seed.
@@ -125,6 +136,20 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
                                       cfg.horizon)
   train_step = jax.jit(jax.vmap(one_step), donate_argnums=0)
 
+  # ============================================================================ validation
+  val_metrics = jax.jit(jax.vmap(step_lib.make_val_metrics(policy, cfg.batch_size, cfg.n_obs,
+                                                           cfg.horizon)))
+
+  def validate(state) -> list[dict]:
+    """Each seed's validation, on the batches its single run would draw."""
+    if val_windows is None:
+      return [{} for _ in seeds]
+    out = [val_metrics(state.ema_params, data, val_windows,
+                       jnp.stack([step_lib.val_key(s, i) for s in seeds]), n_val)
+           for i in range(cfg.val_batches)]
+    loss, mse = np.mean(np.asarray(jax.device_get(out), np.float64), axis=0)  # [2, seeds] -> [seeds]
+    return [{"val_loss": float(l), "val_action_mse": float(e)} for l, e in zip(loss, mse)]
+
   # ============================================================================ loop
   start = int(np.asarray(state.step)[0])
   log(f"training {len(seeds)} seeds {seeds} of {policy.kind}/{cfg.net} ({n_params:,} params "
@@ -141,7 +166,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
       preempted = (stop_at is not None and done >= stop_at) or stop.requested()
       at_log = done % cfg.log_every == 0 or done == cfg.num_steps
       at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted
-      if not (at_log or at_ckpt):
+      at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
+      if not (at_log or at_ckpt or at_val):
         continue
       losses = np.asarray(jax.device_get(pending), np.float64)   # [steps, seeds]
       pending = []
@@ -155,6 +181,9 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
       t_log, s_log = now, done
       finals = [dict(step=done, loss=float(losses[:, i].mean()), lr=lr)
                 for i in range(len(seeds))]
+      if at_val:
+        for f, v in zip(finals, validate(state)):
+          f.update(v)
       for w, f in zip(writers, finals):
         w.write(dict(f, steps_per_s=rate))
       if at_log:
@@ -164,7 +193,9 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
         host = jax.device_get(state)
         for i, (c, meta) in enumerate(zip(ckpts, metas)):
           one = jax.tree.map(lambda x: x[i], host)
-          c.save(done, one, dict(meta, step=done, metrics=finals[i]))
+          # best/ by held-out denoising loss, as a single run without in-loop evaluation
+          best = -finals[i]["val_loss"] if "val_loss" in finals[i] else None
+          c.save(done, one, dict(meta, step=done, metrics=finals[i]), best_metric=best)
       if preempted:
         if done < cfg.num_steps and stop.reason:
           log(stopped_message(done, stop.reason))

@@ -54,3 +54,23 @@ def make_train_step(policy, tx, ema_cfg: optim.EMAConfig, lr_fn, batch_size: int
                          opt_state=opt_state), metrics
 
   return train_step
+
+
+def make_val_metrics(policy, batch_size: int, n_obs: int, horizon: int, batch_sharding=None):
+  """(params, data, windows, key[, n_windows]) -> (denoising loss, action MSE of a sampled chunk)
+  on one batch of held-out windows: the validation of `dpjax.train` and of `dpjax.seeds`."""
+
+  def val_metrics(params, data, windows, key, n_windows=None):
+    key_batch, key_loss, key_sample = jax.random.split(key, 3)
+    batch = make_batch(data, windows, key_batch, batch_size, n_obs, horizon, batch_sharding,
+                       n_windows)
+    loss = policy.loss(params, batch, key_loss)
+    pred = policy.predict_chunk(params, policy.batch_condition(params, batch), key_sample)
+    return loss, jnp.mean(jnp.square(pred - batch["action"]))
+
+  return val_metrics
+
+
+def val_key(seed: int, i: int):
+  """The key of validation batch i: the same batches at every validation, for comparable losses."""
+  return jax.random.fold_in(jax.random.PRNGKey(seed + 1), i)

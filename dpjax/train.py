@@ -234,20 +234,14 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
   # ============================================================================ validation
   val_data_windows = put_replicated(np.asarray(val_windows, np.int32)) if len(val_windows) else None
 
-  @jax.jit
-  def val_batch_metrics(params, data, windows, key):
-    key_batch, key_loss, key_sample = jax.random.split(key, 3)
-    batch = step_lib.make_batch(data, windows, key_batch, cfg.batch_size, cfg.n_obs,
-                                cfg.horizon, batch_sharding)
-    loss = policy.loss(params, batch, key_loss)
-    pred = policy.predict_chunk(params, policy.batch_condition(params, batch), key_sample)
-    return loss, jnp.mean(jnp.square(pred - batch["action"]))
+  val_batch_metrics = jax.jit(step_lib.make_val_metrics(policy, cfg.batch_size, cfg.n_obs,
+                                                       cfg.horizon, batch_sharding))
 
   def validate(state):
     if val_data_windows is None:
       return {}
     out = [val_batch_metrics(state.ema_params, data, val_data_windows,
-                             jax.random.fold_in(jax.random.PRNGKey(cfg.seed + 1), i))
+                             step_lib.val_key(cfg.seed, i))
            for i in range(cfg.val_batches)]
     loss, mse = np.mean(jax.device_get(out), axis=0)
     return {"val_loss": float(loss), "val_action_mse": float(mse)}

@@ -335,9 +335,6 @@ def load_spec(source, axes: str | None = None, cwd: str | None = None) -> dict:
       raise GridError(f"{where}: vmap_seeds trains the values of the 'seed' axis as one program, "
                       f"so 'seed' must be an axis of its own (not coupled); axes: "
                       f"{list(out['axes'])}")
-    if out["eval"] is not None and out["eval"]["checkpoint"] == "best":
-      raise GridError(f"{where}: vmapped seeds keep no best/ checkpoint (dpjax.train --seeds "
-                      f"runs no validation or in-loop evaluation); use eval.checkpoint 'last'")
     out["vmap_seeds"] = True
   return out
 
@@ -642,6 +639,10 @@ def check_runs(spec, runs: list[Run]) -> dict[str, str]:
     if reason is None and spec.get("vmap_seeds"):
       from dpjax import seeds
       reason = seeds.unsupported(cfg)
+      if reason is None and cfg.eval_env and (spec["eval"] or {}).get("checkpoint") == "best":
+        reason = (f"vmapped seeds keep best/ by validation loss, not by the in-loop evaluation "
+                  f"(--eval_env={cfg.eval_env}) a single run keeps it by; use eval.checkpoint "
+                  f"'last', or eval_env ''")
     if reason is None and not os.path.exists(cfg.dataset):
       target = os.path.abspath(cfg.dataset)
       if not any(c == target or c.startswith(target + os.sep) for c in creates):

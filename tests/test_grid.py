@@ -167,9 +167,6 @@ def test_vmap_seeds_groups_a_settings_seeds_into_one_task(tmp_path):
   with pytest.raises(grid.GridError, match="'seed' must be an axis of its own"):
     grid.load_spec(_tiny(tmp_path, axes={"lr": [1e-3, 2e-3], "seed": [0, 1]},
                          coupled=[["lr", "seed"]], vmap_seeds=True))
-  with pytest.raises(grid.GridError, match="keep no best/ checkpoint.*'last'"):
-    grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, vmap_seeds=True,
-                         eval=dict(TINY_EVAL, checkpoint="best")))
   with pytest.raises(grid.GridError, match="'vmap_seeds' is true or false"):
     grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, vmap_seeds="yes"))
   with pytest.raises(grid.GridError, match="--seeds cannot be set in a grid.*make seed an axis"):
@@ -184,6 +181,13 @@ def test_vmap_seeds_groups_a_settings_seeds_into_one_task(tmp_path):
                                flags={"obs_keys": ["image", "state"]}))
   bad = grid.check_runs(image, grid.expand(image, str(tmp_path / "I")))
   assert set(bad) == {"seed=0", "seed=1"} and all("image observations" in v for v in bad.values())
+  # best/ of vmapped seeds is by validation loss; a single run with --eval_env keeps it by score.
+  best = grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, vmap_seeds=True,
+                              eval=dict(TINY_EVAL, checkpoint="best"), flags={"eval_env": "pusht"}))
+  (why,) = grid.check_runs(best, grid.expand(best, str(tmp_path / "B"))).values()
+  assert "best/ by validation loss" in why and "eval.checkpoint 'last'" in why
+  best = grid.load_spec(dict(best, flags={}))
+  assert grid.check_runs(best, grid.expand(best, str(tmp_path / "B"))) == {}
 
 
 def test_local_order_puts_each_settings_first_seed_first():

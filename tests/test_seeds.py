@@ -22,8 +22,10 @@ def _leaves(workdir, ema=True):
 
 def test_vmapped_seeds_match_single_runs_and_resume(tmp_path, random_dataset):
   from dpjax import seeds as seeds_lib, train
-  # val_ratio > 0: each seed has its own episode split, hence window table and normaliser.
-  base = tiny_config(dataset=random_dataset, val_ratio=0.25, num_steps=6, ckpt_every=3)
+  # val_ratio > 0: each seed has its own episode split, hence window table and normaliser, and
+  # validation batches; best/ is kept by validation loss, in both.
+  base = tiny_config(dataset=random_dataset, val_ratio=0.25, num_steps=6, ckpt_every=3,
+                     val_every=3, val_batches=2)
   for s in (0, 3):
     train.train(base.replace(seed=s, workdir=str(tmp_path / f"single_{s}")), log=_quiet)
   cfg = base.replace(workdir=str(tmp_path / "batched"), seeds=(0, 3))
@@ -41,6 +43,14 @@ def test_vmapped_seeds_match_single_runs_and_resume(tmp_path, random_dataset):
     for a, b in zip(single, batched):
       # vmap batches the matmuls, which may reassociate float32 sums: equal to rounding.
       np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-6)
+    # The same validation (losses at steps 3 and 6) and the same best/ step.
+    val = [[json.loads(l) for l in open(os.path.join(w, "metrics.jsonl"))]
+           for w in (str(tmp_path / f"single_{s}"), seeds_lib.seed_workdir(cfg.workdir, s))]
+    val = [{r["step"]: r["val_loss"] for r in rows if "val_loss" in r} for rows in val]
+    assert sorted(val[0]) == [3, 6] and sorted(val[1]) == [3, 6], val
+    np.testing.assert_allclose([val[1][k] for k in (3, 6)], [val[0][k] for k in (3, 6)],
+                               rtol=1e-4)
+    assert meta["step"] == single_meta["step"] == max(val[0], key=lambda k: -val[0][k])
   # Different seeds really differ (the test would pass trivially if every seed were seed 0).
   a, _ = _leaves(seeds_lib.seed_workdir(cfg.workdir, 0))
   b, _ = _leaves(seeds_lib.seed_workdir(cfg.workdir, 3))
