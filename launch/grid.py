@@ -1135,6 +1135,8 @@ def run_task(grid_dir: str, index: int) -> int:
     def nothing_left() -> bool:
       return not rest()  # a stop closes every open run; a failure only the stage's
 
+    record(todo, "running", stage="waiting")  # all of them: none looks dead while others train
+
     for step in manifest["spec"].get("prepare") or []:
       if os.path.exists(step["creates"]):
         continue
