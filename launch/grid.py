@@ -1132,8 +1132,11 @@ def run_task(grid_dir: str, index: int) -> int:
         return rc if rc > 0 else 128 - rc
       return None
 
-    def nothing_left() -> bool:
-      return not rest()  # a stop closes every open run; a failure only the stage's
+    def halt(rc) -> int | None:
+      """The task's exit code if a failed stage ends it (a stop, or no run left), else None."""
+      if forward.signum is not None or _stopping_signal(rc) is not None:
+        return rc  # a stop closed every open run
+      return (result or rc) if not rest() else None
 
     record(todo, "running", stage="waiting")  # all of them: none looks dead while others train
 
@@ -1160,8 +1163,8 @@ def run_task(grid_dir: str, index: int) -> int:
       if rc is None:
         trained_now |= {r["name"] for r in members}
         continue
-      if nothing_left():
-        return result or rc
+      if halt(rc) is not None:
+        return halt(rc)
       result = result or rc
     who = (lambda r: f"{r['name']}: ") if vmapped else (lambda r: "")
     for r in rest():
@@ -1180,8 +1183,8 @@ def run_task(grid_dir: str, index: int) -> int:
             os.remove(summary)  # a stale result must not outlive a failed re-evaluation
           rc = stage("eval", r["eval_cmd"], [r])
           if rc is not None:
-            if nothing_left():
-              return result or rc
+            if halt(rc) is not None:
+              return halt(rc)
             result = result or rc
             continue  # the task's other runs are evaluated all the same
           if not os.path.exists(summary):
