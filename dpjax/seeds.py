@@ -140,13 +140,13 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   val_metrics = jax.jit(jax.vmap(step_lib.make_val_metrics(policy, cfg.batch_size, cfg.n_obs,
                                                            cfg.horizon)))
 
+  # Each seed's validation batches are its single run's; the keys are fixed, made once.
+  val_keys = [jnp.stack([step_lib.val_key(s, i) for s in seeds]) for i in range(cfg.val_batches)]
+
   def validate(state) -> list[dict]:
-    """Each seed's validation, on the batches its single run would draw."""
     if val_windows is None:
       return [{} for _ in seeds]
-    out = [val_metrics(state.ema_params, data, val_windows,
-                       jnp.stack([step_lib.val_key(s, i) for s in seeds]), n_val)
-           for i in range(cfg.val_batches)]
+    out = [val_metrics(state.ema_params, data, val_windows, k, n_val) for k in val_keys]
     loss, mse = np.mean(np.asarray(jax.device_get(out), np.float64), axis=0)  # [2, seeds] -> [seeds]
     return [{"val_loss": float(l), "val_action_mse": float(e)} for l, e in zip(loss, mse)]
 

@@ -237,12 +237,12 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
   val_batch_metrics = jax.jit(step_lib.make_val_metrics(policy, cfg.batch_size, cfg.n_obs,
                                                        cfg.horizon, batch_sharding))
 
+  val_keys = [step_lib.val_key(cfg.seed, i) for i in range(cfg.val_batches)]  # fixed batches
+
   def validate(state):
     if val_data_windows is None:
       return {}
-    out = [val_batch_metrics(state.ema_params, data, val_data_windows,
-                             step_lib.val_key(cfg.seed, i))
-           for i in range(cfg.val_batches)]
+    out = [val_batch_metrics(state.ema_params, data, val_data_windows, k) for k in val_keys]
     loss, mse = np.mean(jax.device_get(out), axis=0)
     return {"val_loss": float(loss), "val_action_mse": float(mse)}
 

@@ -485,22 +485,21 @@ def expand(spec, grid_dir: str | None = None, python: str | None = None) -> list
     if name in names:
       raise GridError(f"runs {names[name]} and {overrides} get the same name {name!r}")
     names[name] = overrides
-    task, log = name, os.path.join(grid_dir, "logs", f"{name}.log")
-    workdir = os.path.join(grid_dir, "runs", name)
-    train_cmd = (python, "-m", "dpjax.train", *base, *fixed,
-                 *(flag_arg(k, v) for k, v in overrides.items()), f"--workdir={workdir}")
     if spec.get("vmap_seeds"):
       # The seeds of one setting are one task: `dpjax.train --seeds=...` into the group's
       # directory, where each seed lands in its own workdir (dpjax/seeds.py), and one log.
       from dpjax.seeds import seed_workdir
-      rest = {k: v for k, v in overrides.items() if k != "seed"}
-      task = run_name({**rest, "seeds": spec["axes"]["seed"]})
-      group_dir = os.path.join(grid_dir, "runs", task)
-      workdir, log = seed_workdir(group_dir, overrides["seed"]), os.path.join(
-          grid_dir, "logs", f"{task}.log")
-      train_cmd = (python, "-m", "dpjax.train", *base, *fixed,
-                   *(flag_arg(k, v) for k, v in rest.items()),
-                   flag_arg("seeds", spec["axes"]["seed"]), f"--workdir={group_dir}")
+      train_flags = {k: v for k, v in overrides.items() if k != "seed"}
+      task = run_name({**train_flags, "seeds": spec["axes"]["seed"]})
+      train_flags["seeds"] = spec["axes"]["seed"]
+      train_dir = os.path.join(grid_dir, "runs", task)
+      workdir = seed_workdir(train_dir, overrides["seed"])
+    else:
+      task, train_flags = name, overrides
+      train_dir = workdir = os.path.join(grid_dir, "runs", name)
+    log = os.path.join(grid_dir, "logs", f"{task}.log")
+    train_cmd = (python, "-m", "dpjax.train", *base, *fixed,
+                 *(flag_arg(k, v) for k, v in train_flags.items()), f"--workdir={train_dir}")
     eval_dir = os.path.join(workdir, "eval")
     eval_cmd = None
     if spec["eval"] is not None:
@@ -1163,8 +1162,9 @@ def run_task(grid_dir: str, index: int) -> int:
       if rc is None:
         trained_now |= {r["name"] for r in members}
         continue
-      if halt(rc) is not None:
-        return halt(rc)
+      code = halt(rc)
+      if code is not None:
+        return code
       result = result or rc
     who = (lambda r: f"{r['name']}: ") if vmapped else (lambda r: "")
     for r in rest():
@@ -1183,8 +1183,9 @@ def run_task(grid_dir: str, index: int) -> int:
             os.remove(summary)  # a stale result must not outlive a failed re-evaluation
           rc = stage("eval", r["eval_cmd"], [r])
           if rc is not None:
-            if halt(rc) is not None:
-              return halt(rc)
+            code = halt(rc)
+            if code is not None:
+              return code
             result = result or rc
             continue  # the task's other runs are evaluated all the same
           if not os.path.exists(summary):
