@@ -124,9 +124,11 @@ def bench_train(dtype, iters, batch, down_dims, conv_impl=""):
 
 
 def bench_seeds(n_seeds, iters, batch, down_dims):
-  """K seeds stepped by one vmapped program (dpjax.seeds) against K single-seed steps."""
+  """K runs stepped by one vmapped program (dpjax.seeds: K seeds, or K learning rates, one
+  program either way) against K single-run steps."""
   import jax
   import jax.numpy as jnp
+  from dpjax import state as state_lib, step as step_lib
   cfg = reference_config("float32", down_dims, batch)
   step, init, data, windows = _train_setup(cfg, batch)
   single = jax.jit(step, donate_argnums=0)
@@ -134,8 +136,11 @@ def bench_seeds(n_seeds, iters, batch, down_dims):
   keys = jnp.stack([jax.random.PRNGKey(s) for s in range(n_seeds)])
   stacked = jax.jit(jax.vmap(init))(keys)
   stack = lambda x: jnp.broadcast_to(x, (n_seeds,) + x.shape)
-  args = (jax.tree.map(stack, data), stack(windows), jnp.full((n_seeds,), windows.shape[0]))
-  vmapped = jax.jit(jax.vmap(step), donate_argnums=0)
+  opt_cfg, ema_cfg = state_lib.optim_configs(cfg)
+  lrs = opt_cfg.lr * 2.0 ** jnp.arange(n_seeds, dtype=jnp.float32)  # each run its own rate
+  args = (lrs, jax.tree.map(stack, data), stack(windows), jnp.full((n_seeds,), windows.shape[0]))
+  vmapped = jax.jit(jax.vmap(step_lib.make_vmappable_train_step(
+      _policy(cfg), opt_cfg, ema_cfg, batch, cfg.n_obs, cfg.horizon)), donate_argnums=0)
   k_s = _time_steps(vmapped, stacked, args, iters)
   return dict(bench="seeds_vmapped", seeds=n_seeds, batch=batch,
               down_dims=",".join(map(str, down_dims)), one_seed_ms=one_s * 1e3,

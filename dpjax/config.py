@@ -22,6 +22,8 @@ class TrainConfig:
   seed: int = 0                     # fixes init, data order, noise, evaluation episodes
   seeds: tuple[int, ...] = ()       # train these seeds as one vmapped program into
                                     # WORKDIR/seed_<s> (dpjax/seeds.py); () = just --seed
+  lrs: tuple[float, ...] = ()       # and/or these peak learning rates, into WORKDIR/lr_<lr>
+                                    # (with --seeds: lr_<lr>_seed_<s>); () = just --lr
   # --- policy --------------------------------------------------------------------------------
   policy: str = "diffusion"         # "diffusion" | "bc" (MSE regression baseline, same trunk)
   obs_keys: tuple = ("keypoints",)  # observation entries concatenated as the condition
@@ -134,6 +136,10 @@ class TrainConfig:
       v = getattr(self, name)
       if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
         raise ValueError(f"--{name}={v!r} must be {what}")
+    ok, what = _FLOAT_RANGES["lr"]
+    for v in self.lrs:
+      if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
+        raise ValueError(f"--lrs: {v!r} must be {what}")
     return self
 
 
@@ -174,7 +180,7 @@ _FLOAT_RANGES = {  # field: (test, what the message asks for); NaN fails every t
 
 # Flags that a run may change without invalidating a checkpoint (they do not shape the state).
 RUNTIME_KEYS = frozenset({
-    "workdir", "seeds", "dataset", "dataset_keys", "pretrained_encoder", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
+    "workdir", "seeds", "lrs", "dataset", "dataset_keys", "pretrained_encoder", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
     "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
     "num_inference_steps", "eta", "timestep_spacing", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",

@@ -1,20 +1,24 @@
-"""Several seeds of one configuration trained as one vmapped program.
+"""Several seeds and/or learning rates of one configuration trained as one vmapped program.
 
   python -m dpjax.train --flagfile=experiments/pusht_state.flags --down_dims=64,128 \
       --workdir=runs/seeds --seeds=0,1,2
+  python -m dpjax.train --flagfile=experiments/pusht_state.flags --down_dims=64,128 \
+      --workdir=runs/lrs --lrs=1e-4,3e-4,1e-3 --seeds=0,1     # 6 runs, one program
   python -m launch.grid launch experiments/grids/pusht_horizons.json --vmap_seeds   # in a grid
 
-Small models leave an accelerator mostly idle, so K seeds stacked along a leading axis and stepped
-by `jax.vmap` of the ordinary train step take much less than K times one seed's time (`python -m
+Small models leave an accelerator mostly idle, so K runs stacked along a leading axis and stepped
+by `jax.vmap` of the ordinary train step take much less than K times one run's time (`python -m
 dpjax.bench --what=seeds`: 4 seeds of a 64,128 U-Net in 1.17x one seed's step on an H100; on 2
-CPU cores, already busy with one seed, nothing is gained). Each seed is exactly the run
-`--seed=s --workdir=WORKDIR/seed_s` would be, less in-loop evaluation (--eval_env; best/ is kept
-by validation loss instead): its own episode split, normaliser, initialisation, data order, noise
-and validation batches, and its checkpoints and metrics.jsonl go to that workdir in the usual
-format, so `dpjax.eval`,
-`dpjax.policy.load`, grids and reports read it as a single run, and the single-run command can
-resume it. Window tables of different lengths are padded to one shape; each seed samples only
-its own rows.
+CPU cores, already busy with one seed, nothing is gained). The peak learning rate is an argument
+of the vmapped step (AdamW's state does not hold it), so learning rates stack like seeds.
+
+Each run is exactly the run `--seed=s --lr=x --workdir=WORKDIR/<run>` would be, less in-loop
+evaluation (--eval_env; best/ is kept by validation loss instead): its own episode split,
+normaliser, initialisation, data order, noise and validation batches, and its checkpoints and
+metrics.jsonl go to that workdir in the usual format, so `dpjax.eval`, `dpjax.policy.load`,
+grids and reports read it as a single run, and the single-run command can resume it. <run> is
+seed_<s> (--seeds), lr_<x> (--lrs) or lr_<x>_seed_<s> (both). Window tables of different
+lengths are padded to one shape; each run samples only its own rows.
 """
 from __future__ import annotations
 
@@ -25,13 +29,43 @@ import time
 from dpjax import config as config_lib
 
 
+def run_dir(workdir: str, seed: int | None = None, lr: float | None = None) -> str:
+  """The workdir of one vmapped run under WORKDIR: lr_<lr>_seed_<s>, naming only the values that
+  vary (None: not vmapped); the rate as repr writes it, so distinct rates get distinct names."""
+  return os.path.join(workdir, "_".join(([f"lr_{float(lr)!r}"] if lr is not None else [])
+                                        + ([f"seed_{int(seed)}"] if seed is not None else [])))
+
+
 def seed_workdir(workdir: str, seed: int) -> str:
-  return os.path.join(workdir, f"seed_{seed}")
+  return run_dir(workdir, seed=seed)
+
+
+def run_configs(cfg: config_lib.TrainConfig) -> list[config_lib.TrainConfig]:
+  """The single runs that `cfg`'s --seeds x --lrs stand for (learning rate major), each with
+  its workdir; raises ValueError for a repeated seed or learning rate."""
+  seeds = [int(s) for s in cfg.seeds] or [cfg.seed]
+  lrs = [float(x) for x in cfg.lrs] or [cfg.lr]
+  for name, values in (("seeds", seeds), ("lrs", lrs)):
+    if len(set(values)) != len(values):
+      raise ValueError(f"--{name} has duplicates: {values}")
+  return [cfg.replace(seed=s, lr=lr, seeds=(), lrs=(), eval_env="",
+                      workdir=run_dir(cfg.workdir, s if cfg.seeds else None,
+                                      lr if cfg.lrs else None))
+          for lr in lrs for s in seeds]
+
+
+def _runs(n: int) -> str:
+  return f"{n} run" + ("s" if n != 1 else "")
+
+
+def _label(cfg: config_lib.TrainConfig, run: config_lib.TrainConfig) -> str:
+  return "/".join(([f"lr={run.lr!r}"] if cfg.lrs else [])
+                  + ([f"seed={run.seed}"] if cfg.seeds else []))
 
 
 def _stack_padded(tables):
-  """Window tables of different lengths as one [seeds, max rows, ...] array; the padding repeats
-  a seed's first row and is never sampled (make_batch's n_windows)."""
+  """Window tables of different lengths as one [runs, max rows, ...] array; the padding repeats
+  a run's first row and is never sampled (make_batch's n_windows)."""
   import numpy as np
   pad = max(len(t) for t in tables)
   return np.stack([np.concatenate([t, np.repeat(t[:1], pad - len(t), 0)])
@@ -39,15 +73,17 @@ def _stack_padded(tables):
 
 
 def unsupported(cfg: config_lib.TrainConfig) -> str | None:
-  """Why `cfg` cannot be trained as vmapped seeds, or None (checked before any data is read)."""
+  """Why `cfg` cannot be trained as vmapped runs, or None (checked before any data is read)."""
   from dpjax import policy as policy_lib
   if policy_lib.image_keys(cfg.obs_keys):
-    return "--seeds does not handle image observations yet; train one --seed at a time"
+    return ("--seeds/--lrs do not handle image observations yet; train one --seed and --lr at "
+            "a time")
   return None
 
 
 def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) -> list[dict]:
-  """Train every seed in `cfg.seeds`; returns each seed's final metrics (as `train.train`)."""
+  """Train every run of `cfg.seeds` x `cfg.lrs` (`run_configs`); returns each run's final
+  metrics (as `train.train`), in that order."""
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -60,27 +96,30 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
 
   # ============================================================================ setup
   cfg.check()
-  seeds = [int(s) for s in cfg.seeds]
-  if len(set(seeds)) != len(seeds):
-    raise ValueError(f"--seeds has duplicates: {seeds}")
+  runs = run_configs(cfg)
   if not cfg.workdir or not cfg.dataset:
     raise ValueError("--workdir and --dataset are required")
   if cfg.eval_env:
-    log("note: --seeds trains without in-loop evaluation (best/ is kept by validation loss); "
-        "evaluate each WORKDIR/seed_<s> after")
-  runs = [cfg.replace(seed=s, seeds=(), eval_env="", workdir=seed_workdir(cfg.workdir, s))
-          for s in seeds]
+    log("note: --seeds/--lrs train without in-loop evaluation (best/ is kept by validation "
+        "loss); evaluate each run's workdir after")
+  labels = [_label(cfg, r) for r in runs]
   for r in runs:
     os.makedirs(r.workdir, exist_ok=True)
   ckpts = [checkpoint.Checkpointer(r.workdir, keep=cfg.keep_ckpts) for r in runs]
   resume = [c.latest_step() for c in ckpts]
   if len(set(resume)) != 1:
-    raise ValueError(f"the seed workdirs under {cfg.workdir} are at different steps "
-                     f"{dict(zip(seeds, resume))}; resume them one by one with --seed/--workdir")
+    raise ValueError(f"the run workdirs under {cfg.workdir} are at different steps "
+                     f"{dict(zip(labels, resume))}; resume them one by one with "
+                     f"--seed/--lr/--workdir")
   resume_step = resume[0]
 
   # ============================================================================ data
-  datas = [load_training_data(r, log) for r in runs]
+  # Runs of one seed share its split and data (read once); each keeps its own normaliser.
+  by_seed = {}
+  for r in runs:
+    if r.seed not in by_seed:
+      by_seed[r.seed] = load_training_data(r, log)
+  datas = [by_seed[r.seed] for r in runs]
   normalizers = []
   for r, d in zip(runs, datas):
     if resume_step is None:
@@ -105,11 +144,12 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
     val_windows = None
 
   # ============================================================================ model
-  # The loss sees normalised data only, so one policy (seed 0's normaliser) serves every seed.
+  # The loss sees normalised data only, so one policy (the first run's normaliser) serves all.
   policy = policy_lib.make_policy(cfg, normalizers[0], obs_dim, action_dim)
   opt_cfg, ema_cfg = state_lib.optim_configs(cfg)
-  tx, lr_fn = optim.make_optimizer(opt_cfg), optim.lr_schedule(opt_cfg)
-  keys = jnp.stack([jax.random.PRNGKey(s) for s in seeds])
+  lr_fns = [optim.lr_schedule(state_lib.optim_configs(r)[0]) for r in runs]
+  lrs = jnp.asarray([r.lr for r in runs], jnp.float32)
+  keys = jnp.stack([jax.random.PRNGKey(r.seed) for r in runs])
   init_all = jax.vmap(lambda k: state_lib.init_state(policy, cfg, k, obs_dim))
   abstract_one = jax.eval_shape(lambda: state_lib.init_state(policy, cfg, keys[0], obs_dim))
   n_params = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(abstract_one.params))
@@ -119,48 +159,51 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
     parts = [checkpoint.restore_state(os.path.join(r.workdir, "checkpoints"), abstract_one,
                                       resume_step)[1] for r in runs]
     state = jax.tree.map(lambda *xs: jnp.stack(xs), *parts)
-    log(f"resumed {len(seeds)} seeds from {cfg.workdir} at step {resume_step}")
+    log(f"resumed {_runs(len(runs))} from {cfg.workdir} at step {resume_step}")
+  trained_with = dict(trained_with_seeds=list(by_seed),
+                      **({"trained_with_lrs": [float(x) for x in cfg.lrs]} if cfg.lrs else {}))
   metas = [dict(config=r.to_dict(), normalizer=n.to_dict(), obs_dim=int(obs_dim),
                 action_dim=int(action_dim), n_params=n_params,
                 dataset=os.path.abspath(cfg.dataset),
                 dataset_meta={k: v for k, v in d.store.meta.items() if k != "per_episode"},
                 n_train_episodes=int(len(d.train_eps)), n_val_episodes=int(len(d.val_eps)),
-                trained_with_seeds=seeds)
+                **trained_with)
            for r, n, d in zip(runs, normalizers, datas)]
   for r in runs:
     with open(os.path.join(r.workdir, "config.json"), "w") as f:
       json.dump(r.to_dict(), f, indent=1, sort_keys=True)
 
   # ============================================================================ step
-  one_step = step_lib.make_train_step(policy, tx, ema_cfg, lr_fn, cfg.batch_size, cfg.n_obs,
-                                      cfg.horizon)
+  one_step = step_lib.make_vmappable_train_step(policy, opt_cfg, ema_cfg, cfg.batch_size,
+                                                cfg.n_obs, cfg.horizon)
   train_step = jax.jit(jax.vmap(one_step), donate_argnums=0)
 
   # ============================================================================ validation
   val_metrics = jax.jit(jax.vmap(step_lib.make_val_metrics(policy, cfg.batch_size, cfg.n_obs,
                                                            cfg.horizon)))
 
-  # Each seed's validation batches are its single run's; the keys are fixed, made once.
-  val_keys = [jnp.stack([step_lib.val_key(s, i) for s in seeds]) for i in range(cfg.val_batches)]
+  # Each run's validation batches are its single run's; the keys are fixed, made once.
+  val_keys = [jnp.stack([step_lib.val_key(r.seed, i) for r in runs])
+              for i in range(cfg.val_batches)]
 
   def validate(state) -> list[dict]:
     if val_windows is None:
-      return [{} for _ in seeds]
+      return [{} for _ in runs]
     out = [val_metrics(state.ema_params, data, val_windows, k, n_val) for k in val_keys]
-    loss, mse = np.mean(np.asarray(jax.device_get(out), np.float64), axis=0)  # [2, seeds] -> [seeds]
+    loss, mse = np.mean(np.asarray(jax.device_get(out), np.float64), axis=0)  # [2, runs]
     return [{"val_loss": float(l), "val_action_mse": float(e)} for l, e in zip(loss, mse)]
 
   # ============================================================================ loop
   start = int(np.asarray(state.step)[0])
-  log(f"training {len(seeds)} seeds {seeds} of {policy.kind}/{cfg.net} ({n_params:,} params "
-      f"each) in one program, steps {start}->{cfg.num_steps}")
+  log(f"training {_runs(len(runs))} ({', '.join(labels)}) of {policy.kind}/{cfg.net} "
+      f"({n_params:,} params each) in one program, steps {start}->{cfg.num_steps}")
   stop = _StopRequest(time.time() + cfg.time_limit if cfg.time_limit > 0 else None)
-  pending, finals = [], [dict(step=start) for _ in seeds]
-  writers = [_MetricsWriter(r.workdir) for r in runs]  # each seed's metrics.jsonl, as one run's
+  pending, finals = [], [dict(step=start) for _ in runs]
+  writers = [_MetricsWriter(r.workdir) for r in runs]  # each run's metrics.jsonl, as one run's
   t_log, s_log = time.time(), start
   try:
     for step in range(start, cfg.num_steps):
-      state, m = train_step(state, data, windows, n_windows)
+      state, m = train_step(state, lrs, data, windows, n_windows)
       pending.append(m["loss"])
       done = step + 1
       preempted = (stop_at is not None and done >= stop_at) or stop.requested()
@@ -169,26 +212,25 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
       at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
       if not (at_log or at_ckpt or at_val):
         continue
-      losses = np.asarray(jax.device_get(pending), np.float64)   # [steps, seeds]
+      losses = np.asarray(jax.device_get(pending), np.float64)   # [steps, runs]
       pending = []
       bad = ~np.all(np.isfinite(losses), axis=0)
       if bad.any():
-        raise TrainingError(f"loss became non-finite by step {done} for seeds "
-                            f"{[s for s, b in zip(seeds, bad) if b]}; lower --lr or check data")
-      lr = float(lr_fn(done - 1))
+        raise TrainingError(f"loss became non-finite by step {done} for "
+                            f"{[l for l, b in zip(labels, bad) if b]}; lower --lr or check data")
       now = time.time()
-      rate = (done - s_log) / max(now - t_log, 1e-9)  # steps of all seeds together per second
+      rate = (done - s_log) / max(now - t_log, 1e-9)  # steps of all runs together per second
       t_log, s_log = now, done
-      finals = [dict(step=done, loss=float(losses[:, i].mean()), lr=lr)
-                for i in range(len(seeds))]
+      finals = [dict(step=done, loss=float(losses[:, i].mean()), lr=float(lr_fn(done - 1)))
+                for i, lr_fn in enumerate(lr_fns)]
       if at_val:
         for f, v in zip(finals, validate(state)):
           f.update(v)
       for w, f in zip(writers, finals):
         w.write(dict(f, steps_per_s=rate))
       if at_log:
-        log(f"step {done}/{cfg.num_steps} loss per seed "
-            + " ".join(f"{s}:{f['loss']:.4f}" for s, f in zip(seeds, finals)))
+        log(f"step {done}/{cfg.num_steps} loss "
+            + " ".join(f"{l}:{f['loss']:.4f}" for l, f in zip(labels, finals)))
       if at_ckpt:
         host = jax.device_get(state)
         for i, (c, meta) in enumerate(zip(ckpts, metas)):
@@ -211,6 +253,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   for f in finals:
     f["n_params"] = n_params
   with open(os.path.join(cfg.workdir, "seeds.json"), "w") as f:
-    json.dump({"seeds": seeds, "workdirs": [r.workdir for r in runs], "final": finals}, f,
-              indent=1)
+    json.dump({"seeds": [int(s) for s in cfg.seeds] or [cfg.seed],
+               "lrs": [float(x) for x in cfg.lrs] or [cfg.lr],
+               "runs": [{"seed": r.seed, "lr": r.lr, "workdir": r.workdir} for r in runs],
+               "workdirs": [r.workdir for r in runs], "final": finals}, f, indent=1)
   return finals

@@ -56,6 +56,23 @@ def make_train_step(policy, tx, ema_cfg: optim.EMAConfig, lr_fn, batch_size: int
   return train_step
 
 
+def make_vmappable_train_step(policy, opt_cfg: optim.OptimConfig, ema_cfg: optim.EMAConfig,
+                              batch_size: int, n_obs: int, horizon: int):
+  """(state, lr, data, windows, n_windows) -> (state, metrics): the step of a run whose peak
+  learning rate is an argument, so `jax.vmap` steps runs of several seeds and learning rates as
+  one program (dpjax.seeds). AdamW's state does not hold the rate, so every run's state has one
+  shape."""
+  import dataclasses
+
+  def train_step(state, lr, data, windows, n_windows):
+    opt = dataclasses.replace(opt_cfg, lr=lr)
+    step = make_train_step(policy, optim.make_optimizer(opt), ema_cfg, optim.lr_schedule(opt),
+                           batch_size, n_obs, horizon)
+    return step(state, data, windows, n_windows)
+
+  return train_step
+
+
 def make_val_metrics(policy, batch_size: int, n_obs: int, horizon: int, batch_sharding=None):
   """(params, data, windows, key[, n_windows]) -> (denoising loss, action MSE of a sampled chunk)
   on one batch of held-out windows: the validation of `dpjax.train` and of `dpjax.seeds`."""

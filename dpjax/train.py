@@ -524,7 +524,7 @@ class _MetricsWriter:
 
 def _train_from_flags() -> dict:
   cfg = config_lib.config_from_flags()
-  if cfg.seeds:
+  if cfg.seeds or cfg.lrs:
     from dpjax import seeds
     why = seeds.unsupported(cfg)
     if why:

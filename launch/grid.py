@@ -40,6 +40,9 @@ small model leaves the accelerator idle: 4 seeds in 1.17x one seed's step time o
 seed in GRID_DIR/runs/GROUP/seed_<s>, then each is evaluated on its own; GROUP is the run name with
 `seeds=0-1-2` for the seed, and the group shares logs/GROUP.log. Every run keeps its own status,
 and a resumed group trains only its seeds that need it. Image policies cannot be vmapped yet.
+`"vmap_lrs": true` (`--vmap_lrs`) does the same for the values of an `lr` axis (`--lrs=...`, each
+run in GROUP/lr_<lr>); with both, one task trains a setting's seeds x learning rates
+(GROUP/lr_<lr>_seed_<s>).
 
 Status of a run, from its directory (nothing else needs to survive a crash):
   finished  eval.json exists (for the final checkpoint) and the last checkpoint's step == num_steps
@@ -68,7 +71,7 @@ GRID_DIR layout:
   manifest.json            spec, axes, runs (name, overrides, workdir, eval_dir, commands, status)
                            and the SLURM jobs; written atomically
   runs/NAME/               the run's --workdir (checkpoints/, best/, metrics.jsonl, config.json)
-                           (vmap_seeds: runs/GROUP/seed_<s>/, the same inside)
+                           (vmapped: runs/GROUP/seed_<s>/, lr_<lr>/ or lr_<lr>_seed_<s>/)
   runs/NAME/eval/eval.json its evaluation;   runs/NAME/status.json  its last attempt
   logs/NAME.log            every attempt of the run;   logs/slurm-JOB_TASK.out  SLURM's own
   slurm/submit-K.sbatch    the generated batch scripts
@@ -84,6 +87,7 @@ import difflib
 import fcntl
 import itertools
 import json
+import math
 import os
 import re
 import shlex
@@ -97,12 +101,16 @@ from typing import Any, Callable
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SPEC_KEYS = ("name", "doc", "base_flagfile", "flags", "axes", "coupled", "eval", "prepare",
-             "vmap_seeds")
+             "vmap_seeds", "vmap_lrs")
+# spec key: (the axis whose values it trains as one program, the trainer flag that takes them)
+VMAP_KEYS = {"vmap_seeds": ("seed", "seeds"), "vmap_lrs": ("lr", "lrs")}
 EVAL_KEYS = ("episodes", "flags", "checkpoint")
 RESERVED = {"workdir": "the grid sets --workdir=GRID_DIR/runs/NAME",
             "flagfile": "name it as the spec's base_flagfile",
             "seeds": "make seed an axis; \"vmap_seeds\": true trains its values as one vmapped "
-                     "program"}
+                     "program",
+            "lrs": "make lr an axis; \"vmap_lrs\": true trains its values as one vmapped "
+                   "program"}
 EVAL_RESERVED = {"checkpoint": "the grid evaluates the run's workdir (eval.checkpoint: last|best)",
                  "out": "the grid writes GRID_DIR/runs/NAME/eval", "episodes": "use eval.episodes"}
 DEFAULT_EVAL = {"episodes": 100, "flags": {}, "checkpoint": "last"}
@@ -327,16 +335,22 @@ def load_spec(source, axes: str | None = None, cwd: str | None = None) -> dict:
     raise GridError(f"{where}: {both} are both fixed flags and axes")
   out["eval"] = _normalize_eval(spec.get("eval", {}), where)
   out["prepare"] = _normalize_prepare(spec.get("prepare") or [], where, cwd)
-  vmap = spec.get("vmap_seeds", False)
-  if not isinstance(vmap, bool):
-    raise GridError(f"{where}: 'vmap_seeds' is true or false, got {vmap!r}")
-  if vmap:  # only when on, so that the specs (and manifests) of grids without it are unchanged
-    if "seed" not in out["axes"] or any("seed" in g for g in out["coupled"]):
-      raise GridError(f"{where}: vmap_seeds trains the values of the 'seed' axis as one program, "
-                      f"so 'seed' must be an axis of its own (not coupled); axes: "
-                      f"{list(out['axes'])}")
-    out["vmap_seeds"] = True
+  for key, (axis, _) in VMAP_KEYS.items():
+    vmap = spec.get(key, False)
+    if not isinstance(vmap, bool):
+      raise GridError(f"{where}: {key!r} is true or false, got {vmap!r}")
+    if vmap:  # only when on, so that the specs (and manifests) of grids without it are unchanged
+      if axis not in out["axes"] or any(axis in g for g in out["coupled"]):
+        raise GridError(f"{where}: {key} trains the values of the {axis!r} axis as one program, "
+                        f"so {axis!r} must be an axis of its own (not coupled); axes: "
+                        f"{list(out['axes'])}")
+      out[key] = True
   return out
+
+
+def vmapped_axes(spec: dict) -> list[str]:
+  """The axes whose values one task trains as one vmapped program ('seed', 'lr'), or []."""
+  return [axis for key, (axis, _) in VMAP_KEYS.items() if spec.get(key)]
 
 
 def _normalize_axes(spec: dict, where: str) -> tuple[dict, list]:
@@ -430,7 +444,7 @@ class Run:
   num_steps: int
   train_cmd: tuple
   eval_cmd: tuple | None
-  task: str = ""  # the task that trains it: its own name, or its vmapped seed group's
+  task: str = ""  # the task that trains it: its own name, or its vmapped group's
 
   def to_json(self) -> dict:
     return {"index": self.index, "name": self.name, "overrides": self.overrides,
@@ -479,21 +493,25 @@ def expand(spec, grid_dir: str | None = None, python: str | None = None) -> list
   base = [f"--flagfile={spec['base_flagfile']}"] if spec.get("base_flagfile") else []
   fixed = [flag_arg(k, v) for k, v in spec["flags"].items()]
   num_steps_default = None
+  vmapped = vmapped_axes(spec)
   runs, names = [], {}
   for i, overrides in enumerate(combinations(spec)):
     name = run_name(overrides)
     if name in names:
       raise GridError(f"runs {names[name]} and {overrides} get the same name {name!r}")
     names[name] = overrides
-    if spec.get("vmap_seeds"):
-      # The seeds of one setting are one task: `dpjax.train --seeds=...` into the group's
-      # directory, where each seed lands in its own workdir (dpjax/seeds.py), and one log.
-      from dpjax.seeds import seed_workdir
-      train_flags = {k: v for k, v in overrides.items() if k != "seed"}
-      task = run_name({**train_flags, "seeds": spec["axes"]["seed"]})
-      train_flags["seeds"] = spec["axes"]["seed"]
+    if vmapped:
+      # The seeds (and/or learning rates) of one setting are one task: `dpjax.train --seeds=...
+      # --lrs=...` into the group's directory, where each run lands in its own workdir
+      # (dpjax/seeds.py), and one log.
+      from dpjax.seeds import run_dir
+      train_flags = {k: v for k, v in overrides.items() if k not in vmapped}
+      train_flags.update({VMAP_KEYS[k][1]: spec["axes"][VMAP_KEYS[k][0]] for k in VMAP_KEYS
+                          if VMAP_KEYS[k][0] in vmapped})
+      task = run_name(train_flags)
       train_dir = os.path.join(grid_dir, "runs", task)
-      workdir = seed_workdir(train_dir, overrides["seed"])
+      workdir = run_dir(train_dir, overrides.get("seed") if "seed" in vmapped else None,
+                        overrides.get("lr") if "lr" in vmapped else None)
     else:
       task, train_flags = name, overrides
       train_dir = workdir = os.path.join(grid_dir, "runs", name)
@@ -521,8 +539,8 @@ def expand(spec, grid_dir: str | None = None, python: str | None = None) -> list
 
 def tasks(manifest: dict) -> list[dict]:
   """The grid's tasks, in run order: {'index', 'name', 'runs'}. A task is one run, or with
-  vmap_seeds the runs of one setting (one per seed), trained by one program. Without vmap_seeds
-  task i is run i, so `run-task GRID_DIR I` and old manifests keep their meaning."""
+  vmap_seeds / vmap_lrs the runs of one setting (one per seed and/or learning rate), trained by
+  one program. Without them task i is run i, so `run-task GRID_DIR I` and old manifests keep their meaning."""
   out, by_name = [], {}
   for run in manifest["runs"]:
     name = run.get("task") or run["name"]
@@ -628,6 +646,10 @@ def check_runs(spec, runs: list[Run]) -> dict[str, str]:
     seeds = ",".join(map(str, base_cfg.seeds))
     raise GridError(f"{spec['name']}: the base flagfile sets --seeds={seeds}; in a grid, make "
                     f"seed an axis (\"vmap_seeds\": true trains its values as one program)")
+  if base_cfg.lrs:
+    raise GridError(f"{spec['name']}: the base flagfile sets --lrs="
+                    f"{','.join(map(repr, base_cfg.lrs))}; in a grid, make lr an axis "
+                    f"(\"vmap_lrs\": true trains its values as one program)")
   _check_eval(spec)
   creates = [p["creates"] for p in spec["prepare"]]
   bad = {}
@@ -635,11 +657,11 @@ def check_runs(spec, runs: list[Run]) -> dict[str, str]:
     cfg = base_cfg.replace(**{k: tuple(v) if isinstance(v, list) else v
                               for k, v in run.overrides.items()})
     reason = _trainer_rejects(cfg)
-    if reason is None and spec.get("vmap_seeds"):
+    if reason is None and vmapped_axes(spec):
       from dpjax import seeds
       reason = seeds.unsupported(cfg)
       if reason is None and cfg.eval_env and (spec["eval"] or {}).get("checkpoint") == "best":
-        reason = (f"vmapped seeds keep best/ by validation loss, not by the in-loop evaluation "
+        reason = (f"vmapped runs keep best/ by validation loss, not by the in-loop evaluation "
                   f"(--eval_env={cfg.eval_env}) a single run keeps it by; use eval.checkpoint "
                   f"'last', or eval_env ''")
     if reason is None and not os.path.exists(cfg.dataset):
@@ -929,8 +951,8 @@ def write_manifest(grid_dir: str, spec: dict, runs: list[Run], skipped: dict[str
     moved = sum(r.name in workdirs and workdirs[r.name] != r.workdir for r in runs)
     log(f"--force: adopting the new spec (differs in {', '.join(diff)}); {kept} runs kept, "
         f"{len(runs) - kept - moved} new, {gone} no longer in the grid (left on disk)"
-        + (f", {moved} in new directories that start over (vmap_seeds groups a setting's seeds "
-           f"in one directory; the old ones are left on disk)" if moved else ""))
+        + (f", {moved} in new directories that start over (vmap_seeds and vmap_lrs group a "
+           f"setting's runs in one directory; the old ones are left on disk)" if moved else ""))
   for sub in ("runs", "logs"):
     os.makedirs(os.path.join(grid_dir, sub), exist_ok=True)
   manifest = {
@@ -1029,26 +1051,38 @@ def _prepare_cmd(cmd, python):
   return [python if i == 0 and c == "python" else c for i, c in enumerate(cmd)]
 
 
-def _train_batches(need: list[dict], before: dict, vmapped: bool) -> list[tuple[list, list]]:
-  """(runs, command) of each train stage: one per run, or with vmap_seeds one per group of the
-  task's seeds that are at the same step (all of them, unless some were lost or finished apart:
-  `--seeds` resumes only seeds that are at one step)."""
+def _train_batches(need: list[dict], before: dict, vmapped: list[str]) -> list[tuple[list, list]]:
+  """(runs, command) of each train stage: one per run, or for a vmapped task one per group of
+  its runs that are at the same step (all of them, unless some were lost or finished apart:
+  `--seeds`/`--lrs` resume only runs that are at one step). A group that is not a whole
+  seeds x learning-rates product is trained one learning rate at a time."""
   if not vmapped:
     return [([r], list(r["train_cmd"])) for r in need]
   by_step: dict = {}
   for r in need:
     by_step.setdefault(before[r["name"]]["step"], []).append(r)
-  out = []
+  groups = []
   for members in by_step.values():
-    cmd = [a for a in members[0]["train_cmd"] if not a.startswith("--seeds=")]
-    out.append((members, cmd[:-1] + [flag_arg("seeds", [r["overrides"]["seed"] for r in members]),
-                                     cmd[-1]]))
+    values = {a: list(dict.fromkeys(r["overrides"][a] for r in members)) for a in vmapped}
+    whole = len(members) == math.prod(len(v) for v in values.values())
+    if whole or "lr" not in vmapped:
+      groups.append(members)
+    else:
+      for lr in values["lr"]:
+        groups.append([r for r in members if r["overrides"]["lr"] == lr])
+  out = []
+  for members in groups:
+    flags = [flag_arg(VMAP_KEYS[k][1], list(dict.fromkeys(r["overrides"][a] for r in members)))
+             for k, (a, _) in VMAP_KEYS.items() if a in vmapped]
+    drop = tuple(f"--{VMAP_KEYS[k][1]}=" for k in VMAP_KEYS)
+    cmd = [a for a in members[0]["train_cmd"] if not a.startswith(drop)]
+    out.append((members, cmd[:-1] + flags + [cmd[-1]]))
   return out
 
 
 def run_task(grid_dir: str, index: int) -> int:
   """Train (unless done) then evaluate (unless fresh) the runs of task `index`: one run, or with
-  vmap_seeds one setting's seeds, trained as one program and evaluated one by one. Returns the
+  vmap_seeds / vmap_lrs one setting's runs, trained as one program and evaluated one by one. Returns the
   exit code: 0, the first failed stage's, or 128 + the signal that stopped it."""
   grid_dir = os.path.abspath(grid_dir)
   manifest = load_manifest(grid_dir)
@@ -1057,7 +1091,7 @@ def run_task(grid_dir: str, index: int) -> int:
     raise GridError(f"task index {index} out of range: the grid has {len(all_tasks)} tasks")
   task = all_tasks[index]
   runs, label = task["runs"], task["name"]
-  vmapped = bool(manifest["spec"].get("vmap_seeds"))
+  vmapped = vmapped_axes(manifest["spec"])
   forward = _Forward()
   for run in runs:
     os.makedirs(run["workdir"], exist_ok=True)
@@ -1375,10 +1409,12 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
            executor: str = "local", parallel: int = 0, devices: list[str] | None = None,
            dry_run: bool = False, force: bool = False, skip_invalid: bool = False,
            compile_cache: str = "", python: str | None = None,
-           slurm: SlurmOptions | None = None, vmap_seeds: bool = False, log=print) -> int:
+           slurm: SlurmOptions | None = None, vmap_seeds: bool = False, vmap_lrs: bool = False,
+           log=print) -> int:
   """Validate, write the manifest, and run (local) or submit (slurm) every run not finished.
 
-  `vmap_seeds` turns the spec's vmap_seeds on (it is part of the spec: a grid directory keeps it)."""
+  `vmap_seeds` / `vmap_lrs` turn the spec's keys of that name on (they are part of the spec: a
+  grid directory keeps them)."""
   if executor not in ("local", "slurm"):
     raise GridError(f"unknown executor {executor!r}; use local or slurm")
   cwd = os.getcwd()
@@ -1394,8 +1430,10 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
     spec_source = source
   with _chdir(cwd):
     spec = load_spec(spec_source, axes)
-    if vmap_seeds and not spec.get("vmap_seeds"):
-      spec = load_spec(dict(spec, vmap_seeds=True))
+    turn_on = {k: True for k, on in (("vmap_seeds", vmap_seeds), ("vmap_lrs", vmap_lrs))
+               if on and not spec.get(k)}
+    if turn_on:
+      spec = load_spec(dict(spec, **turn_on))
     grid_dir = os.path.abspath(grid_dir or default_grid_dir(spec))
     python = python or sys.executable
     runs = expand(spec, grid_dir, python)
@@ -1439,7 +1477,8 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
     names = set(_todo(rows))
     todo = todo_tasks(manifest, rows)
     n_todo = sum(len(t["runs"]) for t in todo)
-    grouped = f" in {len(todo)} vmapped seed groups" if spec.get("vmap_seeds") else ""
+    what = " x ".join({"seed": "seed", "lr": "learning-rate"}[a] for a in vmapped_axes(spec))
+    grouped = f" in {len(todo)} vmapped {what} groups" if what else ""
     log(f"grid {spec['name']}: {len(rows)} runs ({_counts(rows)}) -> {n_todo} to do{grouped} "
         f"[{executor}] in {grid_dir}")
     if dry_run:
@@ -1557,6 +1596,9 @@ def _parser() -> argparse.ArgumentParser:
   lp.add_argument("--vmap_seeds", action="store_true",
                   help="train each setting's seeds as one vmapped program (the spec's "
                        "vmap_seeds; needs a seed axis)")
+  lp.add_argument("--vmap_lrs", action="store_true",
+                  help="train each setting's learning rates as one vmapped program (the spec's "
+                       "vmap_lrs; needs an lr axis)")
   for name, kind in (("partition", str), ("time", str), ("gres", str), ("cpus_per_task", int),
                      ("mem", str), ("sbatch_args", str)):
     lp.add_argument(f"--{name}", type=kind, default=kind(), help=f"slurm: sbatch --{name}")
@@ -1594,7 +1636,7 @@ def main(argv: list[str] | None = None) -> int:
                           sbatch_args=args.sbatch_args)
       return launch(args.source, args.grid_dir or None, args.axes, args.executor, args.parallel,
                     devices, args.dry_run, args.force, args.skip_invalid, args.compile_cache,
-                    args.python or None, opts, args.vmap_seeds)
+                    args.python or None, opts, args.vmap_seeds, args.vmap_lrs)
     if args.command == "status":
       return status(args.grid_dir, args.json)
     if args.command == "cancel":

@@ -157,7 +157,7 @@ def test_vmap_seeds_groups_a_settings_seeds_into_one_task(tmp_path):
   # A resumed group trains only the seeds that need it, in one program per step they are at.
   before = {"a": {"step": 1}, "b": {"step": None}, "c": {"step": 1}}
   need = [dict(m["runs"][i], name=n) for i, n in enumerate("abc")]
-  batches = grid._train_batches(need, before, True)
+  batches = grid._train_batches(need, before, ["seed"])
   assert [[r["name"] for r in rs] for rs, _ in batches] == [["a", "c"], ["b"]]
   assert "--seeds=0,2" in batches[0][1] and batches[0][1][-1] == f"--workdir={group}"
   assert "--seeds=1" in batches[1][1] and not any(a == "--seeds=0,1,2" for a in batches[1][1])
@@ -188,6 +188,53 @@ def test_vmap_seeds_groups_a_settings_seeds_into_one_task(tmp_path):
   assert "best/ by validation loss" in why and "eval.checkpoint 'last'" in why
   best = grid.load_spec(dict(best, flags={}))
   assert grid.check_runs(best, grid.expand(best, str(tmp_path / "B"))) == {}
+
+
+def test_vmap_lrs_groups_a_settings_learning_rates_with_or_without_its_seeds(tmp_path):
+  from dpjax import config as config_lib, seeds
+  g = str(tmp_path / "G")
+  axes = {"n_obs": [1, 2], "lr": [1e-3, 1e-4], "seed": [0, 1]}
+  both = grid.load_spec(_tiny(tmp_path, axes=axes, vmap_seeds=True, vmap_lrs=True))
+  runs = grid.expand(both, g)
+  m = grid.write_manifest(g, both, runs, {}, False, sys.executable, {}, log=lambda *a: None)
+  ts = grid.tasks(m)
+  assert [(t["name"], len(t["runs"])) for t in ts] == [("n_obs=1,seeds=0-1,lrs=0.001-0.0001", 4),
+                                                        ("n_obs=2,seeds=0-1,lrs=0.001-0.0001", 4)]
+  group = os.path.join(g, "runs", ts[0]["name"])
+  cmd = runs[0].train_cmd
+  assert {"--n_obs=1", "--seeds=0,1", "--lrs=0.001,0.0001", f"--workdir={group}"} <= set(cmd)
+  assert not any(a.startswith(("--seed=", "--lr=")) for a in cmd)
+  # Each run's workdir is the one the trainer writes for its seed and rate.
+  trainer = seeds.run_configs(config_lib.TrainConfig(workdir=group, seeds=(0, 1), lrs=(1e-3, 1e-4)))
+  assert {(r.seed, r.lr): r.workdir for r in trainer} == {
+      (r.overrides["seed"], r.overrides["lr"]): r.workdir for r in runs[:4]}
+  assert runs[0].workdir == os.path.join(group, "lr_0.001_seed_0")
+  # Resumed: a whole seeds x rates product at one step is one program, else one per rate.
+  need = [dict(r, name=str(i)) for i, r in enumerate(m["runs"][:4])]  # lr-major: .001/0 .001/1 ...
+  at = lambda *steps: {str(i): {"step": s} for i, s in enumerate(steps)}
+  (whole,) = grid._train_batches(need, at(1, 1, 1, 1), ["seed", "lr"])
+  assert "--seeds=0,1" in whole[1] and "--lrs=0.001,0.0001" in whole[1]
+  split = grid._train_batches(need[1:], at(None, 1, 1, 1), ["seed", "lr"])
+  assert [([r["name"] for r in rs], [a for a in c if a.startswith(("--seeds", "--lrs"))])
+          for rs, c in split] == [(["1"], ["--seeds=1", "--lrs=0.001"]),
+                                  (["2", "3"], ["--seeds=0,1", "--lrs=0.0001"])]
+  # vmap_lrs alone: a task per setting and seed, each run in lr_<lr>.
+  lrs_only = grid.load_spec(_tiny(tmp_path, axes=axes, vmap_lrs=True))
+  runs = grid.expand(lrs_only, g)
+  assert len({r.task for r in runs}) == 4
+  assert runs[0].task == "n_obs=1,seed=0,lrs=0.001-0.0001"
+  assert runs[0].workdir == os.path.join(g, "runs", runs[0].task, "lr_0.001")
+  assert "--seed=0" in runs[0].train_cmd and "--lrs=0.001,0.0001" in runs[0].train_cmd
+
+  with pytest.raises(grid.GridError, match="'lr' must be an axis of its own"):
+    grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, vmap_lrs=True))
+  with pytest.raises(grid.GridError, match="--lrs cannot be set in a grid.*vmap_lrs"):
+    grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, flags={"lrs": [1e-3]}))
+  (tmp_path / "lrs.flags").write_text(TINY_FLAGS + f"--dataset={tmp_path / 'data'}\n"
+                                      "--lrs=0.001,0.01\n")
+  with pytest.raises(grid.GridError, match="base flagfile sets --lrs=0.001,0.01"):
+    grid.check_runs(_tiny(tmp_path, base_flagfile=str(tmp_path / "lrs.flags"),
+                          axes={"seed": [0]}), [])
 
 
 def test_local_order_puts_each_settings_first_seed_first():
@@ -457,7 +504,7 @@ def test_vmapped_seeds_train_as_one_program_and_resume_apart(tmp_path, jax_cache
   (section,) = _attempts(log)
   trains = [l for l in section.splitlines() if "] train: " in l and " -m dpjax.train " in l]
   assert len(trains) == 1 and "--seeds=0,1" in trains[0], trains
-  assert "training 2 seeds [0, 1]" in section
+  assert "training 2 runs (seed=0, seed=1)" in section
   assert section.count("] eval: exit 0") == 2 and section.count("finished at step 2") == 2
   params = []
   for i, run in enumerate(m["runs"]):
@@ -481,7 +528,7 @@ def test_vmapped_seeds_train_as_one_program_and_resume_apart(tmp_path, jax_cache
   assert "was seed=0 finished at step 2/2; seed=1 partial at step 1/2" in last, last[:300]
   trains = [l for l in last.splitlines() if "] train: " in l and " -m dpjax.train " in l]
   assert len(trains) == 1 and "--seeds=1 " in trains[0] + " " and "--seeds=0" not in trains[0]
-  assert "resumed 1 seeds" in last and last.count("] eval: exit 0") == 1
+  assert "resumed 1 run from" in last and last.count("] eval: exit 0") == 1
   assert open(os.path.join(seed0["workdir"], "metrics.jsonl")).read() == params[0]
   assert grid.read_record(seed0) == record0 and grid.read_record(seed1)["attempt"] == 2
   assert [row["status"] for row in grid.grid_status(str(g))] == ["finished", "finished"]

@@ -1,4 +1,5 @@
-"""Seeds trained as one vmapped program are the single-seed runs, and resume like them."""
+"""Seeds and learning rates trained as one vmapped program are the single runs, and resume like
+them."""
 from __future__ import annotations
 
 import json
@@ -20,43 +21,62 @@ def _leaves(workdir, ema=True):
   return jax.tree.leaves(jax.device_get(params)), meta
 
 
-def test_vmapped_seeds_match_single_runs_and_resume(tmp_path, random_dataset):
+def test_vmapped_seeds_and_learning_rates_match_single_runs_and_resume(tmp_path,
+                                                                       random_dataset):
+  """--seeds x --lrs: each of the 4 runs is the single run with its --seed and --lr."""
+  import pytest
   from dpjax import seeds as seeds_lib, train
   # val_ratio > 0: each seed has its own episode split, hence window table and normaliser, and
   # validation batches; best/ is kept by validation loss, in both.
   base = tiny_config(dataset=random_dataset, val_ratio=0.25, num_steps=6, ckpt_every=3,
                      val_every=3, val_batches=2)
-  for s in (0, 3):
-    train.train(base.replace(seed=s, workdir=str(tmp_path / f"single_{s}")), log=_quiet)
-  cfg = base.replace(workdir=str(tmp_path / "batched"), seeds=(0, 3))
+  # (seed, lr) of the single runs to compare with: one rate, so that the second single run loads
+  # the first one's compiled step from the cache (the rate is a constant of a single run's step)
+  pairs = ((0, 1e-3), (3, 1e-3))
+  for s, lr in pairs:
+    train.train(base.replace(seed=s, lr=lr, workdir=str(tmp_path / f"single_{s}")), log=_quiet)
+  cfg = base.replace(workdir=str(tmp_path / "batched"), seeds=(0, 3), lrs=(1e-4, 1e-3))
+  runs = seeds_lib.run_configs(cfg)
+  assert [(os.path.basename(r.workdir), r.seed, r.lr) for r in runs] == [
+      ("lr_0.0001_seed_0", 0, 1e-4), ("lr_0.0001_seed_3", 3, 1e-4),
+      ("lr_0.001_seed_0", 0, 1e-3), ("lr_0.001_seed_3", 3, 1e-3)]
+  workdir = {(r.seed, r.lr): r.workdir for r in runs}
   seeds_lib.train_seeds(cfg, log=_quiet, stop_at=3)          # preempted after the step-3 save
   lines = []
   finals = seeds_lib.train_seeds(cfg, log=lines.append)      # resumed
-  assert any("resumed 2 seeds" in l and "step 3" in l for l in lines), lines
-  assert [f["step"] for f in finals] == [6, 6]
+  assert any("resumed 4 runs" in l and "step 3" in l for l in lines), lines
+  assert [f["step"] for f in finals] == [6] * 4
 
-  for s in (0, 3):
+  for s, lr in pairs:
     single, single_meta = _leaves(str(tmp_path / f"single_{s}"))
-    batched, meta = _leaves(seeds_lib.seed_workdir(cfg.workdir, s))
+    batched, meta = _leaves(workdir[s, lr])
     assert meta["normalizer"] == single_meta["normalizer"]
     assert meta["config"]["seed"] == s and meta["n_train_episodes"] == single_meta["n_train_episodes"]
+    assert meta["config"]["lr"] == lr and meta["trained_with_lrs"] == [1e-4, 1e-3]
     for a, b in zip(single, batched):
       # vmap batches the matmuls, which may reassociate float32 sums: equal to rounding.
       np.testing.assert_allclose(a, b, rtol=2e-5, atol=2e-6)
-    # The same validation (losses at steps 3 and 6) and the same best/ step.
-    val = [[json.loads(l) for l in open(os.path.join(w, "metrics.jsonl"))]
-           for w in (str(tmp_path / f"single_{s}"), seeds_lib.seed_workdir(cfg.workdir, s))]
-    val = [{r["step"]: r["val_loss"] for r in rows if "val_loss" in r} for rows in val]
+    # The same validation (losses at steps 3 and 6), the same best/ step, the same logged rate.
+    rows = [[json.loads(l) for l in open(os.path.join(w, "metrics.jsonl"))]
+            for w in (str(tmp_path / f"single_{s}"), workdir[s, lr])]
+    assert [r["lr"] for r in rows[1]] == pytest.approx([r["lr"] for r in rows[0]], rel=1e-6)
+    val = [{r["step"]: r["val_loss"] for r in rs if "val_loss" in r} for rs in rows]
     assert sorted(val[0]) == [3, 6] and sorted(val[1]) == [3, 6], val
     np.testing.assert_allclose([val[1][k] for k in (3, 6)], [val[0][k] for k in (3, 6)],
                                rtol=1e-4)
     assert meta["step"] == single_meta["step"] == max(val[0], key=lambda k: -val[0][k])
-  # Different seeds really differ (the test would pass trivially if every seed were seed 0).
-  a, _ = _leaves(seeds_lib.seed_workdir(cfg.workdir, 0))
-  b, _ = _leaves(seeds_lib.seed_workdir(cfg.workdir, 3))
-  assert max(np.abs(x - y).max() for x, y in zip(a, b)) > 1e-3
+  # Different seeds and rates really differ (the test would pass trivially if every run were
+  # seed 0, or every run used the last rate).
+  a, _ = _leaves(workdir[0, 1e-3])
+  for other in ((3, 1e-3), (0, 1e-4)):
+    b, _ = _leaves(workdir[other])
+    assert max(np.abs(x - y).max() for x, y in zip(a, b)) > 1e-3, other
   summary = json.load(open(os.path.join(cfg.workdir, "seeds.json")))
-  assert summary["seeds"] == [0, 3] and len(summary["workdirs"]) == 2
+  assert summary["seeds"] == [0, 3] and summary["lrs"] == [1e-4, 1e-3]
+  assert summary["workdirs"] == [r.workdir for r in runs]
+  # A run's checkpoint resumes only with its own rate.
+  with pytest.raises(ValueError, match="lr: checkpoint 0.0001 vs now 0.001"):
+    train.train(runs[0].replace(lr=1e-3, num_steps=7), log=_quiet)
 
 
 def test_seed_workdir_resumes_with_the_single_run_command(tmp_path, random_dataset):
@@ -77,3 +97,14 @@ def test_duplicate_seeds_rejected(tmp_path, random_dataset):
   with pytest.raises(ValueError, match="duplicates"):
     seeds_lib.train_seeds(tiny_config(dataset=random_dataset, workdir=str(tmp_path / "x"),
                                       seeds=(1, 1)), log=_quiet)
+
+
+def test_bad_learning_rates_rejected(tmp_path, random_dataset):
+  import pytest
+  from dpjax import seeds as seeds_lib
+  base = tiny_config(dataset=random_dataset, workdir=str(tmp_path / "x"))
+  with pytest.raises(ValueError, match="--lrs has duplicates"):
+    seeds_lib.train_seeds(base.replace(lrs=(1e-4, 1e-4)), log=_quiet)
+  with pytest.raises(ValueError, match="--lrs: -0.001 must be a finite number > 0"):
+    seeds_lib.train_seeds(base.replace(lrs=(1e-4, -1e-3)), log=_quiet)
+  assert not os.path.exists(tmp_path / "x")  # refused before anything is written
