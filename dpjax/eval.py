@@ -126,19 +126,22 @@ class Evaluator:
     self.compile_s = _t.time() - t0
     return self._compiled
 
-  def run_full(self, params):
-    """Per-episode results (numpy) plus the wall time of the compiled program."""
+  def run_full(self, params, seed: int | None = None):
+    """Per-episode results (numpy) plus the wall time of the compiled program; `seed` (default:
+    the constructor's) picks the reset states and noise, so one compiled evaluation serves runs
+    of several seeds (dpjax.seeds)."""
     import jax
     if self._compiled is None:
       self.compile(params)
+    rng = self.rng if seed is None else jax.random.PRNGKey(seed)
     t0 = time.time()
-    result = jax.block_until_ready(self._compiled(params, self.rng))
+    result = jax.block_until_ready(self._compiled(params, rng))
     elapsed = time.time() - t0
     return jax.device_get(result), elapsed
 
-  def run(self, params) -> dict:
+  def run(self, params, seed: int | None = None) -> dict:
     from dpjax import rollout as rollout_lib
-    result, elapsed = self.run_full(params)
+    result, elapsed = self.run_full(params, seed)
     summary = rollout_lib.summarize(result)
     summary["seconds"] = elapsed
     return summary

@@ -12,13 +12,14 @@ dpjax.bench --what=seeds`: 4 seeds of a 64,128 U-Net in 1.17x one seed's step on
 CPU cores, already busy with one seed, nothing is gained). The peak learning rate is an argument
 of the vmapped step (AdamW's state does not hold it), so learning rates stack like seeds.
 
-Each run is exactly the run `--seed=s --lr=x --workdir=WORKDIR/<run>` would be, less in-loop
-evaluation (--eval_env; best/ is kept by validation loss instead): its own episode split,
-normaliser, initialisation, data order, noise and validation batches, and its checkpoints and
-metrics.jsonl go to that workdir in the usual format, so `dpjax.eval`, `dpjax.policy.load`,
-grids and reports read it as a single run, and the single-run command can resume it. <run> is
-seed_<s> (--seeds), lr_<x> (--lrs) or lr_<x>_seed_<s> (both). Window tables of different
-lengths are padded to one shape; each run samples only its own rows.
+Each run is exactly the run `--seed=s --lr=x --workdir=WORKDIR/<run>` would be: its own episode
+split, normaliser, initialisation, data order, noise, validation batches and in-loop evaluation
+episodes (--eval_env, run after run on the stacked EMA weights; best/ kept by its score, or by
+validation loss without one), and its checkpoints and metrics.jsonl go to that workdir in the
+usual format, so `dpjax.eval`, `dpjax.policy.load`, grids and reports read it as a single run,
+and the single-run command can resume it. <run> is seed_<s> (--seeds), lr_<x> (--lrs) or
+lr_<x>_seed_<s> (both). Window tables of different lengths are padded to one shape; each run
+samples only its own rows.
 """
 from __future__ import annotations
 
@@ -48,7 +49,7 @@ def run_configs(cfg: config_lib.TrainConfig) -> list[config_lib.TrainConfig]:
   for name, values in (("seeds", seeds), ("lrs", lrs)):
     if len(set(values)) != len(values):
       raise ValueError(f"--{name} has duplicates: {values}")
-  return [cfg.replace(seed=s, lr=lr, seeds=(), lrs=(), eval_env="",
+  return [cfg.replace(seed=s, lr=lr, seeds=(), lrs=(),
                       workdir=run_dir(cfg.workdir, s if cfg.seeds else None,
                                       lr if cfg.lrs else None))
           for lr in lrs for s in seeds]
@@ -91,17 +92,15 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   from dpjax import checkpoint, optim, policy as policy_lib, state as state_lib
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
-  from dpjax.train import (TrainingError, _MetricsWriter, _StopRequest, check_resumed_dims,
-                           load_training_data, stopped_message)
+  from dpjax.train import (TrainingError, _MetricsWriter, _StopRequest, at_eval_step,
+                           check_resumed_dims, eval_record, eval_seed, load_training_data,
+                           make_evaluator, stopped_message)
 
   # ============================================================================ setup
   cfg.check()
   runs = run_configs(cfg)
   if not cfg.workdir or not cfg.dataset:
     raise ValueError("--workdir and --dataset are required")
-  if cfg.eval_env:
-    log("note: --seeds/--lrs train without in-loop evaluation (best/ is kept by validation "
-        "loss); evaluate each run's workdir after")
   labels = [_label(cfg, r) for r in runs]
   for r in runs:
     os.makedirs(r.workdir, exist_ok=True)
@@ -193,6 +192,23 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
     loss, mse = np.mean(np.asarray(jax.device_get(out), np.float64), axis=0)  # [2, runs]
     return [{"val_loss": float(l), "val_action_mse": float(e)} for l, e in zip(loss, mse)]
 
+  # ============================================================================ evaluation
+  # Each run is evaluated as its single run would be: its own policy (normaliser) and episodes
+  # (seed). Runs with one normaliser (one seed's rates, or every run when --val_ratio=0) share
+  # one compiled evaluation.
+  evaluators, by_normalizer = [None] * len(runs), {}
+  if cfg.eval_env:
+    for i, (r, n) in enumerate(zip(runs, normalizers)):
+      key = json.dumps(n.to_dict(), sort_keys=True)
+      if key not in by_normalizer:
+        by_normalizer[key] = make_evaluator(r, policy_lib.make_policy(r, n, obs_dim, action_dim))
+      evaluators[i] = by_normalizer[key]
+
+  def evaluate(state) -> list[dict]:
+    return [eval_record(ev.run(jax.tree.map(lambda x: x[i], state.ema_params),
+                               seed=eval_seed(r.seed)))
+            for i, (ev, r) in enumerate(zip(evaluators, runs))]
+
   # ============================================================================ loop
   start = int(np.asarray(state.step)[0])
   log(f"training {_runs(len(runs))} ({', '.join(labels)}) of {policy.kind}/{cfg.net} "
@@ -210,7 +226,10 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
       at_log = done % cfg.log_every == 0 or done == cfg.num_steps
       at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted
       at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
-      if not (at_log or at_ckpt or at_val):
+      at_eval = at_eval_step(cfg, done)
+      # Every evaluated step is also checkpointed, so the best checkpoint is the best evaluated one.
+      at_ckpt = at_ckpt or at_eval
+      if not (at_log or at_ckpt or at_val or at_eval):
         continue
       losses = np.asarray(jax.device_get(pending), np.float64)   # [steps, runs]
       pending = []
@@ -226,17 +245,27 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
       if at_val:
         for f, v in zip(finals, validate(state)):
           f.update(v)
+      if at_eval:
+        for f, e in zip(finals, evaluate(state)):
+          f.update(e)
       for w, f in zip(writers, finals):
         w.write(dict(f, steps_per_s=rate))
-      if at_log:
+      if at_log or at_eval:
         log(f"step {done}/{cfg.num_steps} loss "
             + " ".join(f"{l}:{f['loss']:.4f}" for l, f in zip(labels, finals)))
+      if at_eval:
+        log(f"step {done}/{cfg.num_steps} eval_mean_score "
+            + " ".join(f"{l}:{f['eval_mean_score']:.4g}" for l, f in zip(labels, finals)))
       if at_ckpt:
         host = jax.device_get(state)
         for i, (c, meta) in enumerate(zip(ckpts, metas)):
           one = jax.tree.map(lambda x: x[i], host)
-          # best/ by held-out denoising loss, as a single run without in-loop evaluation
-          best = -finals[i]["val_loss"] if "val_loss" in finals[i] else None
+          # best/ as the single run keeps it: by the env evaluation when there is one, else by
+          # held-out denoising loss
+          if cfg.eval_env:
+            best = finals[i].get("eval_mean_score")
+          else:
+            best = -finals[i]["val_loss"] if "val_loss" in finals[i] else None
           c.save(done, one, dict(meta, step=done, metrics=finals[i]), best_metric=best)
       if preempted:
         if done < cfg.num_steps and stop.reason:

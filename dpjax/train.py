@@ -246,18 +246,12 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
     loss, mse = np.mean(jax.device_get(out), axis=0)
     return {"val_loss": float(loss), "val_action_mse": float(mse)}
 
-  evaluator = None
-  if cfg.eval_env:
-    from dpjax import eval as eval_lib
-    evaluator = eval_lib.Evaluator(eval_lib.make_env(cfg.eval_env, policy), policy,
-                                   n_episodes=cfg.eval_episodes,
-                                   n_steps=cfg.eval_steps or None, seed=cfg.seed + 12345)
+  evaluator = make_evaluator(cfg, policy)
 
   def run_eval(state, step):
     if evaluator is None:
       return {}
-    summary = evaluator.run(state.ema_params)
-    return {f"eval_{k}": v for k, v in summary.items()}
+    return eval_record(evaluator.run(state.ema_params))
 
   # ============================================================================ loop
   writer = _MetricsWriter(cfg.workdir, enabled=is_main)
@@ -280,8 +274,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
       at_log = done % cfg.log_every == 0 or done == cfg.num_steps
       preempted = (stop_at is not None and done >= stop_at) or stop.requested()
       at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
-      at_eval = evaluator is not None and ((cfg.eval_every and done % cfg.eval_every == 0)
-                                           or done == cfg.num_steps)
+      at_eval = evaluator is not None and at_eval_step(cfg, done)
       # Every evaluated step is also checkpointed, so the best checkpoint is the best evaluated one.
       at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted or at_eval
       if not (at_log or at_ckpt or at_val or at_eval):
@@ -520,6 +513,30 @@ class _MetricsWriter:
       self.f.close()
     if self.tb:
       self.tb[0].close()
+
+
+def make_evaluator(cfg: config_lib.TrainConfig, policy):
+  """The in-loop evaluation of a run (--eval_env, at --eval_every and at the end), or None."""
+  if not cfg.eval_env:
+    return None
+  from dpjax import eval as eval_lib
+  return eval_lib.Evaluator(eval_lib.make_env(cfg.eval_env, policy), policy,
+                            n_episodes=cfg.eval_episodes, n_steps=cfg.eval_steps or None,
+                            seed=eval_seed(cfg.seed))
+
+
+def eval_seed(seed: int) -> int:
+  """The seed of a run's in-loop evaluation episodes (not its training seed's own stream)."""
+  return seed + 12345
+
+
+def at_eval_step(cfg: config_lib.TrainConfig, done: int) -> bool:
+  return bool(cfg.eval_env) and ((cfg.eval_every and done % cfg.eval_every == 0)
+                                 or done == cfg.num_steps)
+
+
+def eval_record(summary: dict) -> dict:
+  return {f"eval_{k}": v for k, v in summary.items()}
 
 
 def _train_from_flags() -> dict:

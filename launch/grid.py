@@ -660,10 +660,6 @@ def check_runs(spec, runs: list[Run]) -> dict[str, str]:
     if reason is None and vmapped_axes(spec):
       from dpjax import seeds
       reason = seeds.unsupported(cfg)
-      if reason is None and cfg.eval_env and (spec["eval"] or {}).get("checkpoint") == "best":
-        reason = (f"vmapped runs keep best/ by validation loss, not by the in-loop evaluation "
-                  f"(--eval_env={cfg.eval_env}) a single run keeps it by; use eval.checkpoint "
-                  f"'last', or eval_env ''")
     if reason is None and not os.path.exists(cfg.dataset):
       target = os.path.abspath(cfg.dataset)
       if not any(c == target or c.startswith(target + os.sep) for c in creates):

@@ -181,12 +181,10 @@ def test_vmap_seeds_groups_a_settings_seeds_into_one_task(tmp_path):
                                flags={"obs_keys": ["image", "state"]}))
   bad = grid.check_runs(image, grid.expand(image, str(tmp_path / "I")))
   assert set(bad) == {"seed=0", "seed=1"} and all("image observations" in v for v in bad.values())
-  # best/ of vmapped seeds is by validation loss; a single run with --eval_env keeps it by score.
+  # best/ of vmapped seeds is kept as a single run keeps it (by the in-loop evaluation's score),
+  # so eval.checkpoint 'best' with --eval_env is a grid like any other.
   best = grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}, vmap_seeds=True,
                               eval=dict(TINY_EVAL, checkpoint="best"), flags={"eval_env": "pusht"}))
-  (why,) = grid.check_runs(best, grid.expand(best, str(tmp_path / "B"))).values()
-  assert "best/ by validation loss" in why and "eval.checkpoint 'last'" in why
-  best = grid.load_spec(dict(best, flags={}))
   assert grid.check_runs(best, grid.expand(best, str(tmp_path / "B"))) == {}
 
 

@@ -108,3 +108,39 @@ def test_bad_learning_rates_rejected(tmp_path, random_dataset):
   with pytest.raises(ValueError, match="--lrs: -0.001 must be a finite number > 0"):
     seeds_lib.train_seeds(base.replace(lrs=(1e-4, -1e-3)), log=_quiet)
   assert not os.path.exists(tmp_path / "x")  # refused before anything is written
+
+
+def test_vmapped_runs_evaluate_in_the_loop_as_single_runs(tmp_path):
+  """--eval_env under --seeds: each run is evaluated on its own episodes at the single run's
+  steps, with the single run's results, and best/ is kept by its score."""
+  import pytest
+  from conftest import write_random
+  from dpjax import seeds as seeds_lib, train
+  data = write_random(tmp_path / "data", obs_dim=5, act_dim=2)  # Push-T's 'state' is 5-d
+  base = tiny_config(dataset=data, num_steps=2, ckpt_every=2, log_every=1, eval_env="pusht",
+                     eval_every=1, eval_episodes=2, eval_steps=4)
+  train.train(base.replace(seed=1, workdir=str(tmp_path / "single")), log=_quiet)
+  cfg = base.replace(workdir=str(tmp_path / "batched"), seeds=(0, 1))
+  lines = []
+  seeds_lib.train_seeds(cfg, log=lines.append)
+  assert any("eval_mean_score seed=0:" in l for l in lines), lines
+
+  def evals(workdir):
+    rows = [json.loads(l) for l in open(os.path.join(workdir, "metrics.jsonl"))]
+    return {r["step"]: (r["eval_mean_score"], r["eval_smoothness"]) for r in rows
+            if "eval_mean_score" in r}
+
+  single, batched = evals(str(tmp_path / "single")), evals(seeds_lib.seed_workdir(cfg.workdir, 1))
+  assert sorted(single) == sorted(batched) == [1, 2]
+  # The score (Push-T coverage: the reset states, in 4 steps) and the smoothness of the actions
+  # taken (the policy's weights and sampling noise) are the single run's.
+  for k in (1, 2):
+    assert batched[k] == pytest.approx(single[k], rel=1e-4, abs=1e-6), k
+  assert single[1][1] != single[2][1]  # the smoothness does see the weights
+  # Each seed has its own evaluation episodes (reset states), as its single run would.
+  assert evals(seeds_lib.seed_workdir(cfg.workdir, 0))[1][0] != batched[1][0]
+  # best/ is chosen by the evaluation score, in both.
+  _, single_meta = _leaves(str(tmp_path / "single"))
+  _, meta = _leaves(seeds_lib.seed_workdir(cfg.workdir, 1))
+  assert meta["step"] == single_meta["step"]
+  assert meta["metrics"]["eval_mean_score"] == pytest.approx(single_meta["metrics"]["eval_mean_score"])
