@@ -74,21 +74,13 @@ def test_vmapped_seeds_and_learning_rates_match_single_runs_and_resume(tmp_path,
   summary = json.load(open(os.path.join(cfg.workdir, "seeds.json")))
   assert summary["seeds"] == [0, 3] and summary["lrs"] == [1e-4, 1e-3]
   assert summary["workdirs"] == [r.workdir for r in runs]
-  # A run's checkpoint resumes only with its own rate.
+  # The single-run command resumes a run (its config: the one single_3 compiled), and only with
+  # its own rate.
+  lines = []
+  out = train.train(runs[3].replace(num_steps=9), log=lines.append)
+  assert out["step"] == 9 and any("resumed" in l and "step 6" in l for l in lines), lines
   with pytest.raises(ValueError, match="lr: checkpoint 0.0001 vs now 0.001"):
     train.train(runs[0].replace(lr=1e-3, num_steps=7), log=_quiet)
-
-
-def test_seed_workdir_resumes_with_the_single_run_command(tmp_path, random_dataset):
-  from dpjax import seeds as seeds_lib, train
-  cfg = tiny_config(dataset=random_dataset, workdir=str(tmp_path / "b"), seeds=(1, 2),
-                    num_steps=3, ckpt_every=3)
-  seeds_lib.train_seeds(cfg, log=_quiet)
-  lines = []
-  out = train.train(cfg.replace(seeds=(), seed=2, num_steps=5,
-                                workdir=seeds_lib.seed_workdir(cfg.workdir, 2)),
-                    log=lines.append)
-  assert out["step"] == 5 and any("resumed" in l for l in lines), lines
 
 
 def test_duplicate_seeds_rejected(tmp_path, random_dataset):
