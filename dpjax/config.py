@@ -132,14 +132,13 @@ class TrainConfig:
       v = getattr(self, name)
       if isinstance(v, bool) or not isinstance(v, int) or v < low:
         raise ValueError(f"--{name}={v!r} must be an integer >= {low}")
-    for name, (ok, what) in _FLOAT_RANGES.items():
-      v = getattr(self, name)
+    checks = [(f"--{name}={getattr(self, name)!r}", name, getattr(self, name))
+              for name in _FLOAT_RANGES]
+    checks += [(f"--lrs: {v!r}", "lr", v) for v in self.lrs]  # each rate as --lr's
+    for flag, name, v in checks:
+      ok, what = _FLOAT_RANGES[name]
       if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
-        raise ValueError(f"--{name}={v!r} must be {what}")
-    ok, what = _FLOAT_RANGES["lr"]
-    for v in self.lrs:
-      if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
-        raise ValueError(f"--lrs: {v!r} must be {what}")
+        raise ValueError(f"{flag} must be {what}")
     return self
 
 

@@ -93,8 +93,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
   from dpjax.train import (TrainingError, _MetricsWriter, _StopRequest, at_eval_step,
-                           check_resumed_dims, eval_record, eval_seed, load_training_data,
-                           make_evaluator, stopped_message)
+                           best_metric, check_resumed_dims, eval_record, eval_seed,
+                           load_training_data, make_evaluator, stopped_message)
 
   # ============================================================================ setup
   cfg.check()
@@ -224,11 +224,10 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
       done = step + 1
       preempted = (stop_at is not None and done >= stop_at) or stop.requested()
       at_log = done % cfg.log_every == 0 or done == cfg.num_steps
-      at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted
       at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
       at_eval = at_eval_step(cfg, done)
       # Every evaluated step is also checkpointed, so the best checkpoint is the best evaluated one.
-      at_ckpt = at_ckpt or at_eval
+      at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted or at_eval
       if not (at_log or at_ckpt or at_val or at_eval):
         continue
       losses = np.asarray(jax.device_get(pending), np.float64)   # [steps, runs]
@@ -260,13 +259,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
         host = jax.device_get(state)
         for i, (c, meta) in enumerate(zip(ckpts, metas)):
           one = jax.tree.map(lambda x: x[i], host)
-          # best/ as the single run keeps it: by the env evaluation when there is one, else by
-          # held-out denoising loss
-          if cfg.eval_env:
-            best = finals[i].get("eval_mean_score")
-          else:
-            best = -finals[i]["val_loss"] if "val_loss" in finals[i] else None
-          c.save(done, one, dict(meta, step=done, metrics=finals[i]), best_metric=best)
+          c.save(done, one, dict(meta, step=done, metrics=finals[i]),
+                 best_metric=best_metric(cfg, finals[i]))  # as the single run keeps best/
       if preempted:
         if done < cfg.num_steps and stop.reason:
           log(stopped_message(done, stop.reason))

@@ -5,6 +5,8 @@ for the host; the step is folded into the RNG here, so a resumed run replays exa
 """
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import optax
@@ -62,8 +64,6 @@ def make_vmappable_train_step(policy, opt_cfg: optim.OptimConfig, ema_cfg: optim
   learning rate is an argument, so `jax.vmap` steps runs of several seeds and learning rates as
   one program (dpjax.seeds). AdamW's state does not hold the rate, so every run's state has one
   shape."""
-  import dataclasses
-
   def train_step(state, lr, data, windows, n_windows):
     opt = dataclasses.replace(opt_cfg, lr=lr)
     step = make_train_step(policy, optim.make_optimizer(opt), ema_cfg, optim.lr_schedule(opt),

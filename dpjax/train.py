@@ -274,7 +274,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
       at_log = done % cfg.log_every == 0 or done == cfg.num_steps
       preempted = (stop_at is not None and done >= stop_at) or stop.requested()
       at_val = cfg.val_every and (done % cfg.val_every == 0 or done == cfg.num_steps)
-      at_eval = evaluator is not None and at_eval_step(cfg, done)
+      at_eval = at_eval_step(cfg, done)
       # Every evaluated step is also checkpointed, so the best checkpoint is the best evaluated one.
       at_ckpt = done % cfg.ckpt_every == 0 or done == cfg.num_steps or preempted or at_eval
       if not (at_log or at_ckpt or at_val or at_eval):
@@ -309,11 +309,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
         if not bool(all_finite(state.params)):
           raise TrainingError(f"parameters became non-finite by step {done}; stopping (the last "
                               f"good checkpoint is step {last_good} in {cfg.workdir}/checkpoints)")
-        # Best by the env evaluation when there is one, else by held-out denoising loss.
-        if evaluator is not None:
-          metric = record.get("eval_mean_score")
-        else:
-          metric = -record["val_loss"] if "val_loss" in record else None
+        metric = best_metric(cfg, record)
         ckpt.save(done, state, dict(meta, step=done, metrics=record), best_metric=metric)
         last_good = done
         if metric is not None and (best is None or metric > best):
@@ -537,6 +533,14 @@ def at_eval_step(cfg: config_lib.TrainConfig, done: int) -> bool:
 
 def eval_record(summary: dict) -> dict:
   return {f"eval_{k}": v for k, v in summary.items()}
+
+
+def best_metric(cfg: config_lib.TrainConfig, record: dict) -> float | None:
+  """What best/ keeps the highest of: the env evaluation's score when there is one, else the
+  negated held-out denoising loss; None at a step that has neither."""
+  if cfg.eval_env:
+    return record.get("eval_mean_score")
+  return -record["val_loss"] if "val_loss" in record else None
 
 
 def _train_from_flags() -> dict:

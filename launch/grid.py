@@ -104,6 +104,7 @@ SPEC_KEYS = ("name", "doc", "base_flagfile", "flags", "axes", "coupled", "eval",
              "vmap_seeds", "vmap_lrs")
 # spec key: (the axis whose values it trains as one program, the trainer flag that takes them)
 VMAP_KEYS = {"vmap_seeds": ("seed", "seeds"), "vmap_lrs": ("lr", "lrs")}
+VMAP_FLAGS = dict(VMAP_KEYS.values())  # axis: trainer flag
 EVAL_KEYS = ("episodes", "flags", "checkpoint")
 RESERVED = {"workdir": "the grid sets --workdir=GRID_DIR/runs/NAME",
             "flagfile": "name it as the spec's base_flagfile",
@@ -506,8 +507,7 @@ def expand(spec, grid_dir: str | None = None, python: str | None = None) -> list
       # (dpjax/seeds.py), and one log.
       from dpjax.seeds import run_dir
       train_flags = {k: v for k, v in overrides.items() if k not in vmapped}
-      train_flags.update({VMAP_KEYS[k][1]: spec["axes"][VMAP_KEYS[k][0]] for k in VMAP_KEYS
-                          if VMAP_KEYS[k][0] in vmapped})
+      train_flags.update({VMAP_FLAGS[a]: spec["axes"][a] for a in vmapped})
       task = run_name(train_flags)
       train_dir = os.path.join(grid_dir, "runs", task)
       workdir = run_dir(train_dir, overrides.get("seed") if "seed" in vmapped else None,
@@ -642,14 +642,11 @@ def check_runs(spec, runs: list[Run]) -> dict[str, str]:
   """
   spec = load_spec(spec)
   base_cfg = _base_config(spec)
-  if base_cfg.seeds:
-    seeds = ",".join(map(str, base_cfg.seeds))
-    raise GridError(f"{spec['name']}: the base flagfile sets --seeds={seeds}; in a grid, make "
-                    f"seed an axis (\"vmap_seeds\": true trains its values as one program)")
-  if base_cfg.lrs:
-    raise GridError(f"{spec['name']}: the base flagfile sets --lrs="
-                    f"{','.join(map(repr, base_cfg.lrs))}; in a grid, make lr an axis "
-                    f"(\"vmap_lrs\": true trains its values as one program)")
+  for key, (axis, flag) in VMAP_KEYS.items():
+    if getattr(base_cfg, flag):
+      values = ",".join(map(str, getattr(base_cfg, flag)))
+      raise GridError(f"{spec['name']}: the base flagfile sets --{flag}={values}; in a grid, "
+                      f"make {axis} an axis (\"{key}\": true trains its values as one program)")
   _check_eval(spec)
   creates = [p["creates"] for p in spec["prepare"]]
   bad = {}
@@ -1057,21 +1054,22 @@ def _train_batches(need: list[dict], before: dict, vmapped: list[str]) -> list[t
   by_step: dict = {}
   for r in need:
     by_step.setdefault(before[r["name"]]["step"], []).append(r)
+  def values(members, axis):  # the axis's values among `members`, in order
+    return list(dict.fromkeys(r["overrides"][axis] for r in members))
+
   groups = []
   for members in by_step.values():
-    values = {a: list(dict.fromkeys(r["overrides"][a] for r in members)) for a in vmapped}
-    whole = len(members) == math.prod(len(v) for v in values.values())
+    whole = len(members) == math.prod(len(values(members, a)) for a in vmapped)
     if whole or "lr" not in vmapped:
       groups.append(members)
     else:
-      for lr in values["lr"]:
-        groups.append([r for r in members if r["overrides"]["lr"] == lr])
+      groups += [[r for r in members if r["overrides"]["lr"] == lr]
+                 for lr in values(members, "lr")]
+  drop = tuple(f"--{flag}=" for flag in VMAP_FLAGS.values())
   out = []
   for members in groups:
-    flags = [flag_arg(VMAP_KEYS[k][1], list(dict.fromkeys(r["overrides"][a] for r in members)))
-             for k, (a, _) in VMAP_KEYS.items() if a in vmapped]
-    drop = tuple(f"--{VMAP_KEYS[k][1]}=" for k in VMAP_KEYS)
     cmd = [a for a in members[0]["train_cmd"] if not a.startswith(drop)]
+    flags = [flag_arg(VMAP_FLAGS[a], values(members, a)) for a in vmapped]
     out.append((members, cmd[:-1] + flags + [cmd[-1]]))
   return out
 
