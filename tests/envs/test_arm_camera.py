@@ -99,7 +99,10 @@ def test_dataset_frames_of_a_camera_key_match_the_env(top_view):
       {"env": "arm_block_push"})
   frames = train.dataset_images(store, "image_top", S, log=lambda *_: None, chunk=4)
   assert frames.shape == (3, S, S, 3) and frames.dtype == np.uint8
-  np.testing.assert_array_equal(frames[0], rgb)              # the fixture's state
+  # The fixture's state: the same pixels, up to a rounding step where the batched program (a
+  # chunk of 4) and the single render sum a ray's terms in another order.
+  diff = np.abs(frames[0].astype(int) - rgb.astype(int))
+  assert diff.max() <= 1 and (diff > 0).mean() < 1e-3, (diff.max(), (diff > 0).mean())
   assert np.any(frames[1] != frames[0]) and np.any(frames[2] != frames[0])
   with pytest.raises(ValueError, match="no camera 'side'"):
     train.dataset_images(store, "image_side", S, log=lambda *_: None, chunk=4)
