@@ -4,13 +4,17 @@
     python -m dpjax.bench --what=env --env=pusht --batches=1024,8192
     python -m dpjax.bench --what=eval --env=pusht --episodes=500
     python -m dpjax.bench --what=seeds --seeds=4 --down_dims=64,128 --batch=64   # vmapped seeds
+    python -m dpjax.bench --what=loop --loop_dataset=data/pusht_200 --iters=20  # loop vs bare step
 
 `train` times the exact jitted step of `dpjax.train` (window gather + loss + AdamW + EMA) on the
 reference Push-T state configuration (2-D actions, 40-D condition, down dims 256/512/1024) with a
 synthetic on-device dataset; `ddim` times `DiffusionPolicy.predict_chunk` (one lax.scan of 10
 denoiser calls); `env` times jit(vmap(step)) scanned over control steps; `eval` times the full
 batched evaluation (physics + policy + metrics). Times are medians over --iters after warm-up;
-compile times are reported separately. Record results in BENCHMARKS.md with the card.
+compile times are reported separately. `loop` traces the same steps inside `dpjax.train`'s loop
+(on a real dataset, as a run trains) and dispatched back to back alone, and splits each step's
+period into device busy and idle time (`dpjax.profiling`); the traces stay in --profile_dir.
+Record results in BENCHMARKS.md with the card.
 """
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ import time
 
 from absl import app, flags
 
-_WHAT = flags.DEFINE_list("what", ["train", "ddim"], "train, ddim, data, env, eval, seeds")
+_WHAT = flags.DEFINE_list("what", ["train", "ddim"], "train, ddim, data, env, eval, seeds, loop")
 _SEEDS = flags.DEFINE_list("seeds", ["4"], "seeds: numbers of vmapped seeds to time")
 _BATCH = flags.DEFINE_integer("batch", 256, "training batch")
 _DTYPES = flags.DEFINE_list("dtypes", ["float32"], "compute dtypes to time (float32, bfloat16)")
@@ -33,6 +37,9 @@ _EPISODES = flags.DEFINE_integer("episodes", 500, "episodes for the eval benchma
 _DOWN = flags.DEFINE_list("down_dims", ["256", "512", "1024"], "U-Net down dims")
 _CONV = flags.DEFINE_list("conv_impls", [""], "U-Net conv lowerings to time (\"\" = default)")
 _JSON = flags.DEFINE_string("json", "", "also write the rows as JSON here")
+_DATASET = flags.DEFINE_string("loop_dataset", "data/pusht_200", "loop: the dataset the run trains on")
+_PROFILE_DIR = flags.DEFINE_string("profile_dir", "bench_profiles",
+                                   "loop: where the run's workdir and both traces are written")
 
 
 def _median_time(fn, iters):
@@ -146,6 +153,67 @@ def bench_seeds(n_seeds, iters, batch, down_dims):
               down_dims=",".join(map(str, down_dims)), one_seed_ms=one_s * 1e3,
               sequential_ms=n_seeds * one_s * 1e3, vmapped_ms=k_s * 1e3,
               speedup=n_seeds * one_s / k_s, device=jax.devices()[0].device_kind)
+
+
+def bench_loop(iters, batch, down_dims, dataset, out_dir):
+  """One profiled window of `iters` steps of the reference step, twice in one process: inside
+  dpjax.train's loop (a real run: its sharded step, logging and stop checks, a real dataset)
+  and dispatched back to back alone (the `train` row's program). Rows: the window's period and
+  how the device spent it (dpjax.profiling.summarize)."""
+  import os
+  import shutil
+  import subprocess
+  import sys
+  import jax
+  from dpjax import profiling
+  if not os.path.exists(dataset):
+    raise ValueError(f"--loop_dataset={dataset} does not exist (make one with python -m dpjax.collect "
+                     f"--env=pusht --episodes=200 --out={dataset})")
+  warm = 10
+  workdir = os.path.join(out_dir, "loop_run")
+  shutil.rmtree(workdir, ignore_errors=True)  # a fresh run, not a resumed one
+  cfg = reference_config("float32", down_dims, batch).replace(
+      dataset=dataset, workdir=workdir, num_steps=warm + iters, log_every=warm + iters,
+      ckpt_every=warm + iters, val_every=0, eval_env="", profile_start=warm, profile_steps=iters)
+  # The run is its own process, as a user starts it (and dpjax.train's flags stay out of this one's).
+  flags_of = lambda keys: [f"--{k}=" + (",".join(map(str, v)) if isinstance(v, tuple) else str(v))
+                           for k, v in ((k, getattr(cfg, k)) for k in keys)]
+  cmd = [sys.executable, "-m", "dpjax.train"] + flags_of(
+      ("dataset", "workdir", "obs_keys", "n_obs", "n_action", "horizon", "down_dims", "dtype",
+       "batch_size", "num_steps", "log_every", "ckpt_every", "val_every", "profile_start",
+       "profile_steps")) + ["--eval_env="]
+  r = subprocess.run(cmd, capture_output=True, text=True)
+  if r.returncode != 0:
+    raise RuntimeError(f"the profiled run failed ({' '.join(cmd)}):\n{r.stderr[-3000:]}")
+  rows = [dict(bench="train_loop", program="dpjax.train loop",
+               **_profile_row(profiling.load_events(os.path.join(workdir, "profile"))))]
+  step, init, data, windows = _train_setup(cfg, batch)
+  compiled = jax.jit(step, donate_argnums=0).lower(
+      jax.eval_shape(init, jax.random.PRNGKey(0)), data, windows).compile()
+  state = jax.jit(init)(jax.random.PRNGKey(0))
+  bare_dir = os.path.join(out_dir, "bare_step")
+  shutil.rmtree(bare_dir, ignore_errors=True)
+  prof = profiling.StepProfiler(warm, iters, bare_dir, log=lambda *_: None)
+  for i in range(warm + iters):
+    prof.before(i, state)
+    with prof.annotate(i):
+      state, _ = compiled(state, data, windows)
+    prof.after(i + 1, state)
+  prof.close()
+  rows.append(dict(bench="train_loop", program="bare step, back to back",
+                   **_profile_row(profiling.load_events(bare_dir))))
+  for r in rows:
+    r.update(batch=batch, device=jax.devices()[0].device_kind)
+  return rows
+
+
+def _profile_row(events):
+  from dpjax import profiling
+  s = profiling.summarize(events)
+  return dict(steps=s["steps"], period_ms=s["period_ms"], busy_ms=s["busy_ms"],
+              idle_ms=s["idle_ms"], short_gaps_ms=s["idle_short_gaps_ms"],
+              stalls_ms=s["idle_stalls_ms"], ops_per_step=s["ops_per_step"],
+              dispatch_ms=s["host_dispatch_ms"], top_op=s["top_ops"][0][0][:40])
 
 
 def bench_ddim(dtype, iters, batch, down_dims, conv_impl=""):
@@ -293,12 +361,17 @@ def _run():
     elif what == "seeds":
       jobs += [lambda k=k: bench_seeds(k, _ITERS.value, _BATCH.value, down)
                for k in seed_counts]
+    elif what == "loop":
+      jobs.append(lambda: bench_loop(_ITERS.value, _BATCH.value, down, _DATASET.value,
+                                     _PROFILE_DIR.value))
     else:
       raise ValueError(f"--what: unknown benchmark {what!r}; use train, ddim, data, env, eval, "
-                       f"seeds")
+                       f"seeds, loop")
   for job in jobs:
-    rows.append(job())
-    print(table(rows[-1:]), flush=True)
+    new = job()
+    new = new if isinstance(new, list) else [new]  # a job may measure several rows
+    rows += new
+    print(table(new), flush=True)
     if _JSON.value:  # rewritten after every row, so a run cut short keeps what it measured
       with open(_JSON.value, "w") as f:
         json.dump(rows, f, indent=1)

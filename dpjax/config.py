@@ -96,6 +96,12 @@ class TrainConfig:
   eval_every: int = 0               # evaluate in the env every N steps (0 = only at the end)
   eval_episodes: int = 50           # episodes per evaluation
   eval_steps: int = 0               # control steps per evaluation episode (0 = env default)
+  # --- profiling -----------------------------------------------------------------------------
+  profile_steps: int = 0            # trace this many training steps into WORKDIR/profile
+                                    # (XProf + Perfetto; summary: python -m dpjax.profiling
+                                    # WORKDIR/profile; 0 = none)
+  profile_start: int = 10           # steps this process trains before the trace starts (so
+                                    # that compilation stays out of it)
   # --- devices -------------------------------------------------------------------------------
   num_devices: int = 0              # devices to train on (0 = all local/global devices)
   coordinator_address: str = ""     # multi-host: jax.distributed coordinator host:port
@@ -159,6 +165,7 @@ _INT_RANGES = (
     ("batch_size", 1), ("num_steps", 1), ("log_every", 1), ("ckpt_every", 1), ("keep_ckpts", 1),
     ("val_batches", 1), ("eval_episodes", 1), ("warmup_steps", 0), ("val_every", 0),
     ("eval_every", 0), ("eval_steps", 0), ("max_train_episodes", 0), ("num_devices", 0),
+    ("profile_steps", 0), ("profile_start", 1),
 )
 _INF = float("inf")
 _FLOAT_RANGES = {  # field: (test, what the message asks for); NaN fails every test
@@ -182,6 +189,7 @@ RUNTIME_KEYS = frozenset({
     "workdir", "seeds", "lrs", "dataset", "dataset_keys", "pretrained_encoder", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
     "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
+    "profile_steps", "profile_start",
     "num_inference_steps", "eta", "timestep_spacing", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",
 })
 

@@ -94,7 +94,8 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   from dpjax.data.normalize import Normalizer
   from dpjax.train import (TrainingError, _MetricsWriter, _StopRequest, at_eval_step,
                            best_metric, check_resumed_dims, eval_record, eval_seed,
-                           load_training_data, make_evaluator, stopped_message)
+                           load_training_data, make_evaluator, make_profiler,
+                           stopped_message)
 
   # ============================================================================ setup
   cfg.check()
@@ -217,9 +218,13 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   pending, finals = [], [dict(step=start) for _ in runs]
   writers = [_MetricsWriter(r.workdir) for r in runs]  # each run's metrics.jsonl, as one run's
   t_log, s_log = time.time(), start
+  profiler = make_profiler(cfg, start, log)
   try:
     for step in range(start, cfg.num_steps):
-      state, m = train_step(state, lrs, data, windows, n_windows)
+      profiler.before(step, state)
+      with profiler.annotate(step):
+        state, m = train_step(state, lrs, data, windows, n_windows)
+      profiler.after(step + 1, state)
       pending.append(m["loss"])
       done = step + 1
       preempted = (stop_at is not None and done >= stop_at) or stop.requested()
@@ -268,6 +273,7 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
             f["stopped"] = stop.reason
         break
   finally:
+    profiler.close()
     stop.restore()
     for c in ckpts:
       c.close()

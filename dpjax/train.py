@@ -266,9 +266,13 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
   stop = _StopRequest(deadline)
   best = None
   final_metrics: dict[str, Any] = {}
+  profiler = make_profiler(cfg, start, log, enabled=is_main)
   try:
     for step in range(start, cfg.num_steps):
-      state, m = train_step(state, data, windows)
+      profiler.before(step, state)
+      with profiler.annotate(step):
+        state, m = train_step(state, data, windows)
+      profiler.after(step + 1, state)
       pending.append(m)
       done = step + 1
       at_log = done % cfg.log_every == 0 or done == cfg.num_steps
@@ -321,6 +325,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
           final_metrics["stopped"] = stop.reason
         break
   finally:
+    profiler.close()
     stop.restore()
   ckpt.close()
   writer.close()
@@ -519,6 +524,20 @@ def make_evaluator(cfg: config_lib.TrainConfig, policy):
   return eval_lib.Evaluator(eval_lib.make_env(cfg.eval_env, policy), policy,
                             n_episodes=cfg.eval_episodes, n_steps=cfg.eval_steps or None,
                             seed=eval_seed(cfg.seed))
+
+
+def make_profiler(cfg: config_lib.TrainConfig, start: int, log=print, enabled: bool = True):
+  """The --profile_steps trace of a run's loop (into WORKDIR/profile): it starts after this
+  process has trained --profile_start steps, so the step's compilation stays out of it, and is
+  cut at --num_steps."""
+  from dpjax import profiling
+  first = start + cfg.profile_start
+  n = min(cfg.profile_steps, max(cfg.num_steps - first, 0))
+  if cfg.profile_steps and n == 0:
+    log(f"note: --profile_steps: nothing traced (this run trains steps {start}->{cfg.num_steps}; "
+        f"the trace would start {cfg.profile_start} steps in)")
+  return profiling.StepProfiler(first, n, os.path.join(cfg.workdir, "profile"), log,
+                                enabled=enabled)
 
 
 def eval_seed(seed: int) -> int:

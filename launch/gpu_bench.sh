@@ -11,6 +11,17 @@ export PYTHONUNBUFFERED=1
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader || true
 $py -c "import jax; print('jax', jax.__version__, jax.devices())"
 run() { $py -m dpjax.bench "$@" 2>&1 | grep --line-buffered '^|' | tee -a "$out/tables.md"; }
+# the train loop against its bare step, profiled (the loop's extra ~3 ms/step on the H100 is
+# unexplained): only the two Perfetto traces come back, not the run's checkpoint or xplane files
+if [ -d data/pusht_200 ]; then
+  run --what=loop --iters=20 --loop_dataset=data/pusht_200 --profile_dir=/tmp/bench_profiles \
+    --json="$out/loop.json"
+  for d in loop_run/profile bare_step; do
+    f=$(find /tmp/bench_profiles/$d -name perfetto_trace.json.gz | head -1)
+    [ -n "$f" ] && cp "$f" "$out/perfetto_${d%%/*}.json.gz"
+  done
+fi
+run --what=seeds --seeds=4,8 --down_dims=64,128 --batch=64 --iters=20 --json="$out/seeds.json"
 # the backend-aware conv default (expected: the measured lax.conv train / im2col DDIM rows),
 # with pipelined_ms (steps dispatched back to back, as the train loop runs them)
 run --what=train,ddim --ddim_batches=1 --iters=20 --json="$out/nets_fp32.json"
@@ -19,6 +30,5 @@ for env in hand_relocate hand_reorient arm_block_push arm_pick_place; do
   run --what=env --env=$env --batches=1024,8192 --env_steps=20 --iters=3 --json="$out/env_$env.json"
 done
 run --what=data --json="$out/data.json"
-run --what=seeds --seeds=4,8 --down_dims=64,128 --batch=64 --iters=20 --json="$out/seeds.json"
 run --what=env --batches=1024,8192 --iters=5 --json="$out/env_pusht.json"
 run --what=train,ddim --dtypes=bfloat16 --ddim_batches=1,56 --iters=20 --json="$out/nets_bf16.json"

@@ -43,9 +43,14 @@ def test_vmapped_seeds_and_learning_rates_match_single_runs_and_resume(tmp_path,
   workdir = {(r.seed, r.lr): r.workdir for r in runs}
   seeds_lib.train_seeds(cfg, log=_quiet, stop_at=3)          # preempted after the step-3 save
   lines = []
-  finals = seeds_lib.train_seeds(cfg, log=lines.append)      # resumed
+  # resumed, and one step after the resume traced (the comparisons below: it changes nothing)
+  finals = seeds_lib.train_seeds(cfg.replace(profile_start=1, profile_steps=1), log=lines.append)
   assert any("resumed 4 runs" in l and "step 3" in l for l in lines), lines
   assert [f["step"] for f in finals] == [6] * 4
+  from dpjax import profiling
+  assert any(l.startswith("profiled steps 5-5: ") for l in lines), lines
+  assert profiling.summarize(profiling.load_events(os.path.join(cfg.workdir, "profile")))[
+      "steps"] == 1
 
   for s, lr in pairs:
     single, single_meta = _leaves(str(tmp_path / f"single_{s}"))

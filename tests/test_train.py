@@ -66,12 +66,20 @@ def test_resume_reproduces_uninterrupted_run(tmp_path, random_dataset):
   cut = full.replace(workdir=str(tmp_path / "cut"))
   train.train(cut, log=_quiet, stop_at=3)        # preempted after the step-3 checkpoint
   lines = []
-  train.train(cut, log=lines.append)             # restarted with the same workdir
+  # Restarted with the same workdir, and profiled: after one step (its compilation), steps 5-6 are
+  # traced, which must not change what is trained.
+  train.train(cut.replace(profile_start=1, profile_steps=2), log=lines.append)
   assert any("resumed" in l and "step 3" in l for l in lines), lines
   for a, b in zip(_params(full.workdir), _params(cut.workdir)):
     np.testing.assert_array_equal(a, b)
   for a, b in zip(_params(full.workdir, ema=True), _params(cut.workdir, ema=True)):
     np.testing.assert_array_equal(a, b)
+  from dpjax import profiling
+  assert any(l.startswith("profiled steps 5-6: ") for l in lines), lines
+  s = profiling.summarize(profiling.load_events(os.path.join(cut.workdir, "profile")))
+  assert s["steps"] == 2 and s["ops_per_step"] > 0
+  assert 0 < s["busy_ms"] <= s["period_ms"] and s["idle_ms"] >= 0
+  assert not os.path.exists(os.path.join(full.workdir, "profile"))
 
 
 def test_ctrl_c_checkpoints_and_a_second_one_quits(tmp_path, random_dataset):
