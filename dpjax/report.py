@@ -77,6 +77,13 @@ def _fmt(m, s=None, digits=3) -> str:
   return f"{m:.{digits}f}" if s is None else f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
+def _read_json_quiet(path: str):
+  try:
+    return _read_json(path)
+  except (OSError, ValueError):
+    return None
+
+
 def _read_json(path: str):
   with open(path) as f:
     return json.load(f)
@@ -134,6 +141,21 @@ def _sweep_latency(run: dict, summary: dict, base: str,
   return None
 
 
+def eval_settings(run: dict) -> list[str] | None:
+  """What a run's evaluation measures (episodes, flags, last or best checkpoint), without the
+  paths and interpreter that differ between machines: an eval.json written under other settings
+  (the spec's eval changed, then adopted with --force) is stale. launch/grid.py records them in
+  the run's status.json when it finishes."""
+  if not run.get("eval_cmd"):
+    return None
+  args = list(run["eval_cmd"][3:])  # after python -m dpjax.eval
+  ckpt = next((a for a in args if a.startswith("--checkpoint=")), "--checkpoint=")
+  which = "last" if os.path.basename(os.path.normpath(ckpt.split("=", 1)[1])) == "checkpoints" \
+      else "best"
+  return [f"checkpoint={which}"] + [a for a in args
+                                    if not a.startswith(("--checkpoint=", "--out="))]
+
+
 def load_grid(grid_dir: str) -> dict:
   """The manifest with each run's summary (None plus a reason where results are missing)."""
   try:
@@ -162,6 +184,13 @@ def load_grid(grid_dir: str) -> dict:
             lat = _sweep_latency(run, summary, grid_dir, recorded)
             summary = dict(summary, latency_ms=lat) if lat is not None else summary
           entry["summary"] = summary
+          rec = run.get("workdir") and _read_json_quiet(os.path.join(
+              _resolve(run["workdir"], grid_dir, recorded), "status.json")) or {}
+          if rec.get("eval_settings", eval_settings(run)) != eval_settings(run):
+            entry["summary"] = None
+            entry["reason"] = (f"{path} was written with other eval settings "
+                               f"({' '.join(rec['eval_settings'])}); launch the grid again to "
+                               f"re-evaluate")
       except FileNotFoundError:
         entry["reason"] = f"no {path}"
       except (OSError, ValueError, AttributeError) as e:

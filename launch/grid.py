@@ -729,11 +729,14 @@ def run_status(run: dict, slurm: dict | None = None) -> dict:
   if pruned:  # finished, then its checkpoints were deleted to free disk: the results stand
     step = rec["eval_step"]
   trained = step is not None and step >= run["num_steps"]
+  from dpjax.report import eval_settings
+  current = rec.get("eval_settings", eval_settings(run)) == eval_settings(run)
   evaluated = run.get("eval_cmd") is None or (
-      summary is not None and rec.get("eval_step", step) == step)
+      summary is not None and rec.get("eval_step", step) == step and current)
   status = ("finished" if trained and evaluated else "trained" if trained
             else "partial" if step is not None else "pending")
-  detail = ""
+  detail = ("evaluated with other eval settings; launch again to re-evaluate"
+            if trained and summary is not None and not current else "")
   queued = (slurm or {}).get(run["name"])
   if queued is not None and queued[0] in ("RUNNING", "COMPLETING") and status != "finished":
     return _row(run, "running", step, f"slurm task {queued[1]}", None)
@@ -1106,8 +1109,9 @@ def run_task(grid_dir: str, index: int) -> int:
     recs[r["name"]] = {"attempt": int(prev.get("attempt", 0)) + 1, "log": log_path,
                        "started": _now(), "host": socket.gethostname(), "pid": os.getpid(),
                        "slurm_job": slurm_job, "devices": os.environ.get("CUDA_VISIBLE_DEVICES")}
-    if "eval_step" in prev:
-      recs[r["name"]]["eval_step"] = prev["eval_step"]
+    for k in ("eval_step", "eval_settings"):
+      if k in prev:
+        recs[r["name"]][k] = prev[k]
   final = set()  # runs whose outcome this attempt has recorded
 
   def record(members, state, **kw):
@@ -1206,7 +1210,10 @@ def run_task(grid_dir: str, index: int) -> int:
         continue
       if r.get("eval_cmd"):
         summary = os.path.join(r["eval_dir"], "eval.json")
-        if r["name"] in trained_now or rec.get("eval_step") != step or not os.path.exists(summary):
+        from dpjax.report import eval_settings
+        stale = rec.get("eval_settings", eval_settings(r)) != eval_settings(r)
+        if (r["name"] in trained_now or rec.get("eval_step") != step or stale
+            or not os.path.exists(summary)):
           with contextlib.suppress(FileNotFoundError):
             os.remove(summary)  # a stale result must not outlive a failed re-evaluation
           rc = stage("eval", r["eval_cmd"], [r])
@@ -1221,7 +1228,9 @@ def run_task(grid_dir: str, index: int) -> int:
             say(who(r) + rec["error"])
             result = result or 1
             continue
-      record([r], "finished", stage="done", eval_step=step, exit_code=0)
+      from dpjax.report import eval_settings
+      record([r], "finished", stage="done", eval_step=step, eval_settings=eval_settings(r),
+             exit_code=0)
       say(f"{who(r)}finished at step {step}")
   return result
 

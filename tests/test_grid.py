@@ -318,6 +318,53 @@ def test_manifest_keys_and_refusal_of_another_spec(tmp_path):
   assert len(grid.load_manifest(g)["runs"]) == 3
 
 
+def test_an_evaluation_under_other_eval_settings_is_stale(tmp_path):
+  """A finished run's eval.json stops counting once the spec's eval changes (adopted with
+  --force): the run is 'trained' again, the report leaves it out, and the next launch
+  re-evaluates it. A record from before eval settings were recorded still counts."""
+  from dpjax import report
+  g = str(tmp_path / "G")
+  spec = grid.load_spec(_tiny(tmp_path, axes={"seed": [0]}))
+  grid.write_manifest(g, spec, grid.expand(spec, g), {}, False, sys.executable, {},
+                      log=lambda *a: None)
+  (run,) = grid.load_manifest(g)["runs"]
+  os.makedirs(os.path.join(run["workdir"], "checkpoints", str(run["num_steps"])))
+  os.makedirs(run["eval_dir"])
+  with open(os.path.join(run["eval_dir"], "eval.json"), "w") as f:
+    json.dump({"summary": {"success_rate": 0.5, "mean_max_coverage": 0.7}}, f)
+  rec = {"state": "finished", "eval_step": run["num_steps"],
+         "eval_settings": report.eval_settings(run)}
+  with open(os.path.join(run["workdir"], grid.STATUS_FILE), "w") as f:
+    json.dump(rec, f)
+  assert grid.grid_status(g)[0]["status"] == "finished"
+  assert report.load_grid(g)["runs"][0]["summary"]["success_rate"] == 0.5
+  episodes = spec["eval"]["episodes"]
+  other = grid.load_spec(dict(spec, eval=dict(spec["eval"], episodes=episodes + 1)))
+  grid.write_manifest(g, other, grid.expand(other, g), {}, True, sys.executable, {},
+                      log=lambda *a: None)
+  (run2,) = grid.load_manifest(g)["runs"]
+  assert report.eval_settings(run2) != report.eval_settings(run)
+  assert f"--episodes={episodes + 1}" in report.eval_settings(run2)
+  row = grid.grid_status(g)[0]
+  assert row["status"] == "trained" and "other eval settings" in row["detail"], row
+  entry = report.load_grid(g)["runs"][0]
+  assert entry["summary"] is None and "other eval settings" in entry["reason"], entry
+  # the same settings on another machine (interpreter, paths) are the same settings
+  moved = dict(run, eval_cmd=["/other/python"] + run["eval_cmd"][1:3] + [
+      a.replace(str(tmp_path), "/elsewhere") for a in run["eval_cmd"][3:]])
+  assert report.eval_settings(moved) == report.eval_settings(run)
+  # best vs last checkpoint is a setting
+  best = grid.load_spec(dict(spec, eval=dict(spec["eval"], checkpoint="best")))
+  (run3,) = grid.expand(best, g)
+  assert report.eval_settings({"eval_cmd": list(run3.eval_cmd)})[0] == "checkpoint=best"
+  assert report.eval_settings(run)[0] == "checkpoint=last"
+  # a record without eval_settings (written before they were recorded) keeps its result
+  del rec["eval_settings"]
+  with open(os.path.join(run["workdir"], grid.STATUS_FILE), "w") as f:
+    json.dump(rec, f)
+  assert grid.grid_status(g)[0]["status"] == "finished"
+
+
 def test_slurm_script_maps_array_tasks_to_the_runs_left(tmp_path):
   g = str(tmp_path / "G")
   spec = grid.load_spec(_tiny(tmp_path, axes={"seed": [0, 1, 2, 3]}))
