@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import time
 
 from dpjax import config as config_lib
@@ -53,6 +54,28 @@ def run_configs(cfg: config_lib.TrainConfig) -> list[config_lib.TrainConfig]:
                       workdir=run_dir(cfg.workdir, s if cfg.seeds else None,
                                       lr if cfg.lrs else None))
           for lr in lrs for s in seeds]
+
+
+_RUN_DIR = re.compile(r"^(lr_[^_]+(_seed_-?\d+)?|seed_-?\d+)$")
+
+
+def saved_step(workdir: str) -> int | None:
+  """The newest finished checkpoint's step in a run directory, read from the listing (Orbax
+  names a checkpoint by its bare step once it is complete), creating nothing."""
+  try:
+    steps = [int(n) for n in os.listdir(os.path.join(workdir, "checkpoints")) if n.isdigit()]
+  except (FileNotFoundError, NotADirectoryError):
+    return None
+  return max(steps) if steps else None
+
+
+def vmapped_runs_in(workdir: str) -> list[str]:
+  """The run directories of a --seeds/--lrs set under `workdir` that hold checkpoints."""
+  try:
+    names = sorted(os.listdir(workdir))
+  except (FileNotFoundError, NotADirectoryError):
+    return []
+  return [n for n in names if _RUN_DIR.match(n) and saved_step(os.path.join(workdir, n)) is not None]
 
 
 def _runs(n: int) -> str:
@@ -93,7 +116,7 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
   from dpjax.train import (TrainingError, _MetricsWriter, _StopRequest, at_eval_step,
-                           best_metric, check_resumed_dims, eval_record, eval_seed,
+                           best_metric, check_resumed_data, eval_record, eval_seed,
                            load_training_data, make_evaluator, make_profiler,
                            stopped_message)
 
@@ -103,15 +126,26 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
   if not cfg.workdir or not cfg.dataset:
     raise ValueError("--workdir and --dataset are required")
   labels = [_label(cfg, r) for r in runs]
+  # Checked before anything is created: a refused command leaves the workdir as it was.
+  if saved_step(cfg.workdir) is not None:
+    raise ValueError(f"--workdir={cfg.workdir} holds a single run (checkpoints at step "
+                     f"{saved_step(cfg.workdir)}); the runs of --seeds/--lrs each get a "
+                     f"sub-directory of their own, so give them another --workdir")
+  resume = [saved_step(r.workdir) for r in runs]
+  if len(set(resume)) != 1:
+    new = [l for l, s in zip(labels, resume) if s is None]
+    old = {l: s for l, s in zip(labels, resume) if s is not None}
+    if new and len(set(old.values())) == 1:
+      raise ValueError(f"{cfg.workdir} has runs at step {next(iter(old.values()))} ({', '.join(old)}) "
+                       f"but none yet for {', '.join(new)}; one program trains runs from one "
+                       f"step, so train the new ones under another --workdir")
+    raise ValueError(f"the run workdirs under {cfg.workdir} are at different steps "
+                     f"{dict(zip(labels, resume))}; resume them one by one with "
+                     f"--seed/--lr/--workdir=<the run's directory>")
+  resume_step = resume[0]
   for r in runs:
     os.makedirs(r.workdir, exist_ok=True)
   ckpts = [checkpoint.Checkpointer(r.workdir, keep=cfg.keep_ckpts) for r in runs]
-  resume = [c.latest_step() for c in ckpts]
-  if len(set(resume)) != 1:
-    raise ValueError(f"the run workdirs under {cfg.workdir} are at different steps "
-                     f"{dict(zip(labels, resume))}; resume them one by one with "
-                     f"--seed/--lr/--workdir")
-  resume_step = resume[0]
 
   # ============================================================================ data
   # Runs of one seed share its split and data (read once); each keeps its own normaliser.
@@ -127,7 +161,7 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
     else:
       _, meta = checkpoint.read_meta(os.path.join(r.workdir, "checkpoints"), resume_step)
       config_lib.check_compatible(meta["config"], r, r.workdir)
-      check_resumed_dims(meta, d.obs_all.shape[-1], d.act_all.shape[-1], r)
+      check_resumed_data(meta, d, r)
       normalizers.append(Normalizer.from_dict(meta["normalizer"]))
   obs_dim, action_dim = datas[0].obs_all.shape[-1], datas[0].act_all.shape[-1]
   n_windows = np.array([len(d.train_windows) for d in datas], np.int32)
@@ -167,7 +201,7 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
                 dataset=os.path.abspath(cfg.dataset),
                 dataset_meta={k: v for k, v in d.store.meta.items() if k != "per_episode"},
                 n_train_episodes=int(len(d.train_eps)), n_val_episodes=int(len(d.val_eps)),
-                **trained_with)
+                data_fingerprint=d.fingerprint(), **trained_with)
            for r, n, d in zip(runs, normalizers, datas)]
   for r in runs:
     with open(os.path.join(r.workdir, "config.json"), "w") as f:

@@ -92,14 +92,25 @@ def check_pretrained_encoder(cfg: config_lib.TrainConfig) -> None:
                             f"downloaded)")
 
 
-def check_resumed_dims(meta: dict, obs_dim: int, action_dim: int, cfg) -> None:
-  """A resumed run's dataset must give the observation and action sizes it trained on."""
-  for what, have, key in (("observation", obs_dim, "obs_dim"), ("action", action_dim, "action_dim")):
+def check_resumed_data(meta: dict, td: "TrainingData", cfg) -> None:
+  """A resumed run must see the data it trained on: the same observation and action sizes, and
+  (checkpoints that record it) the same frames, wherever the dataset now lives."""
+  have_dims = {"obs_dim": td.obs_all.shape[-1], "action_dim": td.act_all.shape[-1]}
+  for what, key in (("observation", "obs_dim"), ("action", "action_dim")):
     want = meta.get(key)
-    if want is not None and int(want) != int(have):
+    if want is not None and int(want) != int(have_dims[key]):
       raise ValueError(f"--workdir={cfg.workdir} was trained on {int(want)}-D {what}s per step, "
-                       f"but --dataset={cfg.dataset} gives {int(have)}-D ones (another dataset "
-                       f"or --obs_keys); use a new --workdir")
+                       f"but --dataset={cfg.dataset} gives {int(have_dims[key])}-D ones (another "
+                       f"dataset or --obs_keys); use a new --workdir")
+  want, have = meta.get("data_fingerprint"), td.fingerprint()
+  if want is not None and want != have:
+    raise ValueError(
+        f"--dataset={cfg.dataset} is not the data {cfg.workdir} was trained on "
+        f"({have['n_episodes']} episodes, {have['n_frames']} frames against "
+        f"{want['n_episodes']} and {want['n_frames']}"
+        f"{'; the same sizes, other values' if have['sha1'] != want['sha1'] and have['n_frames'] == want['n_frames'] else ''}"
+        f"): resuming would not reproduce the run. Pass the dataset it was trained on "
+        f"({meta.get('dataset', 'path not recorded')}), or a new --workdir")
 
 
 def train(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) -> dict[str, Any]:
@@ -147,8 +158,14 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
       jax.config.update("jax_cpu_collectives_implementation", "gloo")  # CPU-only hosts, tests
     jax.distributed.initialize(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
   is_main = jax.process_index() == 0
-  from dpjax import cli
+  from dpjax import cli, seeds as seeds_lib
   cli.ensure_dir(cfg.workdir, "--workdir")
+  others = seeds_lib.vmapped_runs_in(cfg.workdir)
+  if others and seeds_lib.saved_step(cfg.workdir) is None:
+    raise ValueError(f"--workdir={cfg.workdir} holds the runs of a --seeds/--lrs set "
+                     f"({', '.join(others)}), not a single run: pass the same --seeds/--lrs to "
+                     f"resume them together, or one run's own directory (--workdir="
+                     f"{os.path.join(cfg.workdir, others[0])}) to resume it alone")
   devices = jax.devices()
   if cfg.num_devices:
     if cfg.num_devices > len(devices):
@@ -175,7 +192,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
   if resume_step is not None:
     _, meta = checkpoint.read_meta(os.path.join(cfg.workdir, "checkpoints"), resume_step)
     config_lib.check_compatible(meta["config"], cfg, cfg.workdir)
-    check_resumed_dims(meta, obs_all.shape[-1], act_all.shape[-1], cfg)
+    check_resumed_data(meta, td, cfg)
     normalizer = Normalizer.from_dict(meta["normalizer"])  # exactly the statistics it trained with
   else:
     normalizer = td.fit_normalizer(cfg)
@@ -219,7 +236,8 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
   meta = dict(config=cfg.to_dict(), normalizer=normalizer.to_dict(), obs_dim=int(obs_dim),
               action_dim=int(action_dim), n_params=n_params, dataset=os.path.abspath(cfg.dataset),
               dataset_meta={k: v for k, v in store.meta.items() if k != "per_episode"},
-              n_train_episodes=int(len(train_eps)), n_val_episodes=int(len(val_eps)))
+              n_train_episodes=int(len(train_eps)), n_val_episodes=int(len(val_eps)),
+              data_fingerprint=td.fingerprint())
   if is_main:
     with open(os.path.join(cfg.workdir, "config.json"), "w") as f:
       json.dump(cfg.to_dict(), f, indent=1, sort_keys=True)
@@ -346,6 +364,18 @@ class TrainingData:
   train_windows: Any        # int32 [W, 3]: (episode_start, episode_end, window_start)
   val_windows: Any
   images: Any = None        # image obs key -> uint8 [N, R, R, 3] (image policies), else {}
+
+  def fingerprint(self) -> dict:
+    """What identifies the data a run trains on, wherever it lives: its sizes and a digest of
+    its episode boundaries, low-dim observations and actions (images are rendered from those
+    or stored beside them)."""
+    import hashlib
+    import numpy as np
+    h = hashlib.sha1()
+    for a in (self.store.episode_ends, self.obs_all, self.act_all):
+      h.update(np.ascontiguousarray(a).tobytes())
+    return {"n_episodes": int(self.store.n_episodes), "n_frames": int(len(self.act_all)),
+            "sha1": h.hexdigest()}
 
   def fit_normalizer(self, cfg):
     """Statistics of the training episodes only, as the reference computes them."""

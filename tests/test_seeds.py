@@ -141,3 +141,32 @@ def test_vmapped_runs_evaluate_in_the_loop_as_single_runs(tmp_path):
   _, meta = _leaves(seeds_lib.seed_workdir(cfg.workdir, 1))
   assert meta["step"] == single_meta["step"]
   assert meta["metrics"]["eval_mean_score"] == pytest.approx(single_meta["metrics"]["eval_mean_score"])
+
+
+def test_single_and_vmapped_runs_do_not_share_a_workdir(tmp_path):
+  """A --seeds/--lrs set and a single run never mix in one workdir, and a set grown by a new
+  rate is refused with what to do; each refusal comes before anything is created."""
+  import pytest
+  from dpjax import seeds as seeds_lib, train
+  base = tiny_config(dataset=str(tmp_path / "unread"))  # refused before any data is read
+  single = tmp_path / "single"
+  (single / "checkpoints" / "6").mkdir(parents=True)
+  with pytest.raises(ValueError, match="holds a single run \\(checkpoints at step 6\\)"):
+    seeds_lib.train_seeds(base.replace(workdir=str(single), seeds=(0, 1)), log=_quiet)
+  assert sorted(os.listdir(single)) == ["checkpoints"]
+
+  vm = tmp_path / "set"
+  for lr in (1e-4, 1e-3):
+    (tmp_path / seeds_lib.run_dir(str(vm), 0, lr) / "checkpoints" / "3").mkdir(parents=True)
+  before = sorted(os.listdir(vm))
+  with pytest.raises(ValueError, match=r"runs at step 3 \(.*\) but none yet for lr=0.003.*"
+                                       r"another --workdir"):
+    seeds_lib.train_seeds(base.replace(workdir=str(vm), seeds=(0,), lrs=(1e-4, 1e-3, 3e-3)),
+                          log=_quiet)
+  assert sorted(os.listdir(vm)) == before      # no lr_0.003_seed_0 left behind
+  with pytest.raises(ValueError, match="holds the runs of a --seeds/--lrs set"):
+    train.train(base.replace(workdir=str(vm)), log=_quiet)
+  assert sorted(os.listdir(vm)) == before      # no checkpoints/ of a single run
+  (vm / "lr_0.001_seed_0" / "checkpoints" / "6").mkdir()
+  with pytest.raises(ValueError, match="different steps .* resume them one by one"):
+    seeds_lib.train_seeds(base.replace(workdir=str(vm), seeds=(0,), lrs=(1e-4, 1e-3)), log=_quiet)

@@ -255,6 +255,15 @@ def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
   with pytest.raises(ValueError, match="trained on 3-D observations per step, but --dataset=.* "
                                        "gives 5-D ones"):
     train.train(cfg.replace(dataset=wide, num_steps=6), log=_quiet)
+  # ... of the same sizes but other values (another seed's episodes): named too.
+  other_data = write_random(tmp_path / "other", seed=1)
+  with pytest.raises(ValueError, match="is not the data .* was trained on \\(8 episodes, 160 "
+                                       "frames against 8 and 160; the same sizes, other values"):
+    train.train(cfg.replace(dataset=other_data, num_steps=6), log=_quiet)
+  # The same data under another path resumes (a dataset may move).
+  import shutil
+  moved = shutil.copytree(random_dataset, tmp_path / "moved")
+  assert train.train(cfg.replace(dataset=str(moved), num_steps=4), log=_quiet)["step"] == 4
   # The policy loader names mismatching parameter shapes when the stored config is bypassed.
   import jax
   from dpjax import checkpoint, policy as policy_lib, state as state_lib
