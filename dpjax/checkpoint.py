@@ -119,8 +119,13 @@ def restore_state(directory: str, abstract_state, step: int | None = None):
         raise CheckpointError(f"checkpoint {directory} step {step}: cannot read "
                               f"({_brief(e_meta)})") from None
       _check_shapes(stored, abstract_state, f"{directory} step {step}")
+      earlier = sorted(s for s in mngr.all_steps() if s < step)
+      here = os.path.join(directory, str(step))
+      hint = (f"; checkpoint {earlier[-1]} remains: move this one aside (mv {here} "
+              f"{here}.damaged) to resume or evaluate from step {earlier[-1]}" if earlier
+              else "; no earlier checkpoint remains")
       raise CheckpointError(f"checkpoint {directory} step {step}: cannot restore, the files are "
-                            f"damaged or incomplete ({_brief(e)})") from None
+                            f"damaged or incomplete ({_brief(e)}){hint}") from None
   return step, restored
 
 

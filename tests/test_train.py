@@ -278,9 +278,9 @@ def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
 
 def test_damaged_checkpoint_is_named_without_a_traceback_flood(tmp_path, random_dataset):
   from dpjax import train
-  cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, num_steps=3)
+  cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, num_steps=6)
   train.train(cfg, log=_quiet)
-  data_dir = os.path.join(cfg.workdir, "checkpoints", "3", "state")
+  data_dir = os.path.join(cfg.workdir, "checkpoints", "6", "state")
   files = [os.path.join(d, f) for d, _, fs in os.walk(data_dir) for f in fs
            if os.sep + "d" + os.sep in os.path.join(d, f)]
   biggest = max(files, key=os.path.getsize)
@@ -290,6 +290,9 @@ def test_damaged_checkpoint_is_named_without_a_traceback_flood(tmp_path, random_
             f"--out={tmp_path / 'eval'}"])
   assert r.returncode == 1, r.stdout[-2000:]
   assert "damaged or incomplete" in r.stderr, r.stderr[-3000:]
+  here = os.path.join(cfg.workdir, "checkpoints", "6")
+  assert f"checkpoint 3 remains: move this one aside (mv {here} {here}.damaged) to resume or " \
+      "evaluate from step 3" in r.stderr, r.stderr[-3000:]
   # Orbax's abandoned reads once printed hundreds of 'Event loop is closed' tracebacks here, and
   # asyncio logged each abandoned read ('Task/Future exception was never retrieved'), in 2 of 6
   # runs even after the first fix: the one-line error must be all there is.
