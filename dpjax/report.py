@@ -338,6 +338,12 @@ def grid_markdown(grid: dict, rows: list[dict]) -> str:
 
 def report_grid(grid_dir: str, out: str) -> str:
   grid = load_grid(grid_dir)
+  if grid["runs"] and all(r["summary"] is None for r in grid["runs"]):
+    reasons = [f"{r['name']}: {r['reason']}" for r in grid["runs"][:3]]
+    more = len(grid["runs"]) - len(reasons)
+    raise ReportError(f"none of the {len(grid['runs'])} runs of {grid_dir} has results yet ("
+                      + "; ".join(reasons) + (f"; {more} more" if more else "")
+                      + "): launch it, or see python -m launch.grid status")
   rows = group_rows(grid)
   table = grid_markdown(grid, rows)
   cli.ensure_dir(out, "--out")

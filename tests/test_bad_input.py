@@ -2,6 +2,7 @@
 batch, negative steps) stop every command line naming the flag, with exit code 1 and nothing
 written (`--batch=0` once looped forever in the collector); a checkpoint evaluated in a task it
 was not trained on is refused before the rollout is traced."""
+import json
 import os
 import subprocess
 import sys
@@ -152,7 +153,8 @@ def test_output_paths_and_integer_lists_are_named(tmp_path, random_dataset, modu
   assert f.read_text() == "keep me\n" and not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("case", ["manifest_is_a_list", "sweep_point_without_keys"])
+@pytest.mark.parametrize("case", ["manifest_is_a_list", "sweep_point_without_keys",
+                                  "grid_without_results"])
 def test_report_of_a_damaged_directory_names_it_and_writes_nothing(tmp_path, case):
   from dpjax import report
   d = tmp_path / "d"
@@ -160,9 +162,29 @@ def test_report_of_a_damaged_directory_names_it_and_writes_nothing(tmp_path, cas
   if case == "manifest_is_a_list":
     (d / "manifest.json").write_text("[]")
     expect = "has no 'runs' list"
-  else:
+  elif case == "sweep_point_without_keys":
     (d / "sweep.json").write_text('{"points": [{"sampler": "ddim", "summary": {}}]}')
     expect = "point 0 has no num_inference_steps, n_action"
+  else:  # launched, nothing evaluated yet: a report of dashes would look like a result
+    runs = [{"name": f"seed={s}", "overrides": {"seed": s}, "eval_dir": f"runs/seed={s}/eval"}
+            for s in (0, 1)]
+    (d / "manifest.json").write_text(json.dumps({"name": "g", "axes": {"seed": [0, 1]},
+                                                 "runs": runs}))
+    expect = r"none of the 2 runs of .* has results yet \(seed=0: no .*eval.json; seed=1: "
   with pytest.raises(report.ReportError, match=expect):
     report.report(str(d))
   assert not (d / "report").exists()
+
+
+@pytest.mark.parametrize("args,error", [
+    (["inspekt", "x"], "error: unknown command 'inspekt'; the commands are inspect, filter, convert"),
+    (["inspect"], "error: inspect takes DATASET, got 0 path argument(s)"),
+    (["convert", "a"], "error: convert takes SRC DST, got 1 path argument(s): a"),
+    ([], "error: give a command: inspect, filter, convert"),
+])
+def test_dataset_tool_usage_errors_end_with_the_error(args, error):
+  r = _cli("dpjax.data", *args)
+  assert r.returncode == 1
+  lines = r.stderr.strip().splitlines()
+  assert lines[0] == "usage:" and lines[-1] == error, r.stderr
+  assert len(lines) == 5, r.stderr  # the three command lines, no flag dump

@@ -41,7 +41,11 @@ FLAGS = flags.FLAGS
 
 
 def _usage(msg: str):
-  raise app.UsageError(f"{msg}\n\n{__doc__}")
+  """The command lines, then the error on the last line; exit status 1 (no flag dump)."""
+  import sys
+  lines = [l for l in __doc__.splitlines() if l.strip().startswith("python -m dpjax.data")]
+  sys.stderr.write("usage:\n" + "\n".join(lines) + f"\nerror: {msg}\n")
+  sys.exit(1)
 
 
 def _inside(path: str, directory: str) -> bool:
@@ -112,12 +116,15 @@ def _convert(src: str, dst: str):
 
 def main(argv):
   args = argv[1:]
-  if not args or args[0] not in COMMANDS:
-    _usage(f"give a command: one of {COMMANDS}")
+  if not args:
+    _usage(f"give a command: {', '.join(COMMANDS)}")
+  if args[0] not in COMMANDS:
+    _usage(f"unknown command {args[0]!r}; the commands are {', '.join(COMMANDS)}")
   cmd, rest = args[0], args[1:]
-  want = 2 if cmd == "convert" else 1
-  if len(rest) != want:
-    _usage(f"{cmd} takes {want} path argument(s), got {rest}")
+  want = ["SRC", "DST"] if cmd == "convert" else ["DATASET"]
+  if len(rest) != len(want):
+    _usage(f"{cmd} takes {' '.join(want)}, got {len(rest)} path argument(s)"
+           + (f": {' '.join(rest)}" if rest else ""))
   from dpjax import cli
   from dpjax.config import quiet_libraries
   quiet_libraries()
