@@ -380,4 +380,5 @@ def _run():
 
 
 if __name__ == "__main__":
-  app.run(main)
+  from dpjax import cli as _cli
+  _cli.run(main)

@@ -52,3 +52,54 @@ def ints(text, flag: str) -> list[int]:
     except ValueError:
       raise ValueError(f"{flag}: {item!r} is not an integer (got {','.join(map(str, items))})")
   return out
+
+
+def run(main):
+  """absl's `app.run(main)`, with a flag error (an unknown or misspelled flag, a bad value) as
+  one `error:` line that names the flagfile and line it came from, and exit status 1."""
+  from absl import app
+  app.run(main, flags_parser=_parse_flags)
+
+
+def _parse_flags(argv):
+  from absl import flags
+  try:
+    return flags.FLAGS(argv)
+  except flags.Error as e:
+    import re
+    msg, notes = str(e), []
+    name = getattr(e, "flagname", None)
+    where = _flagfile_line(argv, name) if name else None
+    if where:
+      notes.append(f"in {where}")
+    guess = re.search(r"\. Did you mean: (.+?) \?$", msg)
+    if guess:
+      msg = msg[:guess.start()]
+      notes.append(f"did you mean --{guess.group(1)}?")
+    print(f"error: {msg}" + (f" ({'; '.join(notes)})" if notes else "")
+          + ". Pass --helpfull to list the flags", file=sys.stderr)
+    sys.exit(1)
+
+
+def _flagfile_line(argv, name: str, seen=None) -> str | None:
+  """'FILE line N' of the first flagfile line (nested flagfiles too) that sets --name."""
+  seen = set() if seen is None else seen
+  files = [a.split("=", 1)[1] for a in argv if a.startswith("--flagfile=")]
+  for path in files:
+    if path in seen:
+      continue
+    seen.add(path)
+    try:
+      with open(path) as f:
+        lines = f.read().splitlines()
+    except OSError:
+      continue
+    for i, line in enumerate(lines, 1):
+      flag = line.strip().split("=", 1)[0]
+      if flag in (f"--{name}", f"--no{name}", f"-{name}"):
+        return f"{path} line {i}"
+    nested = _flagfile_line([l.strip() for l in lines], name, seen)
+    if nested:
+      return nested
+  return None
+

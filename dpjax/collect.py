@@ -124,4 +124,5 @@ def _collect_from_flags():
 
 if __name__ == "__main__":
   define_flags()
-  app.run(main)
+  from dpjax import cli as _cli
+  _cli.run(main)

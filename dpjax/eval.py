@@ -241,4 +241,5 @@ def format_table(rows: list[dict]) -> str:
 
 if __name__ == "__main__":
   define_flags()
-  app.run(main)
+  from dpjax import cli as _cli
+  _cli.run(main)

@@ -130,4 +130,5 @@ def main(argv):
 
 
 if __name__ == "__main__":
-  app.run(main)
+  from dpjax import cli as _cli
+  _cli.run(main)

@@ -527,4 +527,5 @@ def main(argv):
 
 if __name__ == "__main__":
   define_flags()
-  app.run(main)
+  from dpjax import cli as _cli
+  _cli.run(main)

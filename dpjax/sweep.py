@@ -255,4 +255,5 @@ def _main():
 
 if __name__ == "__main__":
   define_flags()
-  app.run(main)
+  from dpjax import cli as _cli
+  _cli.run(main)

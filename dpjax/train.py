@@ -617,4 +617,5 @@ if __name__ == "__main__":
   # Run dpjax.train's main, not this __main__ copy's: dpjax.seeds raises dpjax.train's
   # TrainingError, which must be the class main turns into a clean error.
   from dpjax import train as _module
-  app.run(_module.main)
+  from dpjax import cli as _cli
+  _cli.run(_module.main)

@@ -1442,9 +1442,11 @@ def launch(source: str, grid_dir: str | None = None, axes: str | None = None,
     runs = expand(spec, grid_dir, python)
     bad = check_runs(spec, runs)
     if bad and not skip_invalid:
+      hint = (" (e.g. couple horizon with n_action via 'coupled')"
+              if any("horizon" in why for why in bad.values()) else "")
       raise GridError(f"{len(bad)} of {len(runs)} runs would be rejected by the trainer:\n"
-                      f"{_format_problems(bad)}\nfix the spec (e.g. couple horizon with n_action "
-                      f"via 'coupled'), or pass --skip_invalid to leave them out")
+                      f"{_format_problems(bad)}\nfix the spec{hint}, or pass --skip_invalid to "
+                      f"leave them out")
     if bad and len(bad) == len(runs):
       raise GridError(f"every run would be rejected by the trainer:\n{_format_problems(bad)}")
     if bad:

@@ -188,3 +188,19 @@ def test_dataset_tool_usage_errors_end_with_the_error(args, error):
   lines = r.stderr.strip().splitlines()
   assert lines[0] == "usage:" and lines[-1] == error, r.stderr
   assert len(lines) == 5, r.stderr  # the three command lines, no flag dump
+
+
+def test_an_unknown_flag_in_a_nested_flagfile_is_named_with_its_file_and_line(tmp_path):
+  inner = tmp_path / "inner.flags"
+  inner.write_text("--num_steps=3\n# a comment\n--bogus_steps=1\n")
+  outer = tmp_path / "outer.flags"
+  outer.write_text(f"--batch_size=8\n--flagfile={inner}\n")
+  r = _cli("dpjax.train", f"--flagfile={outer}", f"--workdir={tmp_path / 'w'}")
+  assert r.returncode == 1
+  assert r.stderr.strip() == (f"error: Unknown command line flag 'bogus_steps' (in {inner} line "
+                              f"3; did you mean --num_steps?). Pass --helpfull to list the "
+                              f"flags"), r.stderr
+  assert not (tmp_path / "w").exists()
+  r = _cli("dpjax.eval", "--episodes=many")
+  assert r.returncode == 1 and r.stderr.startswith("error: flag --episodes=many: ") \
+      and r.stderr.strip().count("\n") == 0, r.stderr

@@ -322,7 +322,7 @@ def save(store: EpisodeStore, path: str | os.PathLike, overwrite: bool = False) 
     validate(store, where=f"save {os.fspath(path)}")
     path = os.path.abspath(os.fspath(path))
     if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"dataset path {path} exists (pass overwrite=True to replace it)")
+        raise FileExistsError(f"dataset path {path} exists (--overwrite, or overwrite=True, replaces it)")
     parent, name = os.path.split(path)
     os.makedirs(parent, exist_ok=True)
     header = {

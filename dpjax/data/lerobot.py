@@ -496,11 +496,11 @@ def _plan_features(info: dict, key_map: Mapping[str, str] | None,
     if key_map is not None:
         unknown = [f for f in key_map if f not in features]
         if unknown:
-            raise DatasetError(f"{where}: key_map names features {unknown} absent from info.json "
+            raise DatasetError(f"{where}: the key map (--dataset_keys, --keys) names features {unknown} absent from info.json "
                                f"(features: {sorted(features)})")
         booked = [f for f in key_map if f in BOOKKEEPING_FEATURES]
         if booked:
-            raise DatasetError(f"{where}: key_map names bookkeeping columns {booked}; they are not data keys")
+            raise DatasetError(f"{where}: the key map (--dataset_keys, --keys) names bookkeeping columns {booked}; they are not data keys")
         chosen = list(key_map)
         if "action" in features and "action" not in key_map:
             chosen.append("action")
@@ -1118,7 +1118,7 @@ def save_lerobot(
     validate(store, where=where)
     path = os.path.abspath(os.fspath(path))
     if os.path.exists(path) and not overwrite:
-        raise _PathExistsError(f"{where}: path exists (pass overwrite=True to replace it)")
+        raise _PathExistsError(f"{where}: path exists (--overwrite, or overwrite=True, replaces it)")
     if fps is None:
         fps = store.meta.get("fps")
         if fps is None:

@@ -120,7 +120,7 @@ def save_zarr(store: EpisodeStore, path: str | os.PathLike, overwrite: bool = Fa
     zarr = _zarr()
     path = os.path.abspath(os.fspath(path))
     if os.path.exists(path) and not overwrite:
-        raise FileExistsError(f"{path} exists; pass overwrite=True (--overwrite) to replace it")
+        raise FileExistsError(f"{path} exists (--overwrite, or overwrite=True, replaces it)")
     validate(store, where="save_zarr")
     parent = os.path.dirname(path)
     os.makedirs(parent, exist_ok=True)
