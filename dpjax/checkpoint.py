@@ -231,4 +231,10 @@ def resolve_dir(directory: str) -> str:
       return cand
   if any(n.isdigit() for n in os.listdir(directory)):
     return directory
+  from dpjax.seeds import vmapped_runs_in  # (seeds imports this module: import here)
+  runs = vmapped_runs_in(directory)
+  if runs:
+    raise CheckpointError(f"no checkpoint found in {directory}: it holds the runs of a "
+                          f"--seeds/--lrs set ({', '.join(runs)}); pass one of them, e.g. "
+                          f"{os.path.join(directory, runs[0])}")
   raise CheckpointError(f"no checkpoint found in {directory}")

@@ -108,6 +108,18 @@ def unsupported(cfg: config_lib.TrainConfig) -> str | None:
 def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = None) -> list[dict]:
   """Train every run of `cfg.seeds` x `cfg.lrs` (`run_configs`); returns each run's final
   metrics (as `train.train`), in that order."""
+  from dpjax.train import _remove_empty_dirs
+  new = [d for d in [cfg.workdir] + ([r.workdir for r in run_configs(cfg)] if cfg.workdir else [])
+         if d and not os.path.exists(d)]
+  try:
+    return _train_seeds(cfg, log, stop_at)
+  except BaseException:
+    for d in reversed(new):  # refused before writing anything: no empty run directories
+      _remove_empty_dirs(d)
+    raise
+
+
+def _train_seeds(cfg, log, stop_at):
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -203,10 +215,6 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
                 n_train_episodes=int(len(d.train_eps)), n_val_episodes=int(len(d.val_eps)),
                 data_fingerprint=d.fingerprint(), **trained_with)
            for r, n, d in zip(runs, normalizers, datas)]
-  for r in runs:
-    with open(os.path.join(r.workdir, "config.json"), "w") as f:
-      json.dump(r.to_dict(), f, indent=1, sort_keys=True)
-
   # ============================================================================ step
   one_step = step_lib.make_vmappable_train_step(policy, opt_cfg, ema_cfg, cfg.batch_size,
                                                 cfg.n_obs, cfg.horizon)
@@ -245,6 +253,9 @@ def train_seeds(cfg: config_lib.TrainConfig, log=print, stop_at: int | None = No
             for i, (ev, r) in enumerate(zip(evaluators, runs))]
 
   # ============================================================================ loop
+  for r in runs:  # only now: a set refused while being set up leaves no files behind
+    with open(os.path.join(r.workdir, "config.json"), "w") as f:
+      json.dump(r.to_dict(), f, indent=1, sort_keys=True)
   start = int(np.asarray(state.step)[0])
   log(f"training {_runs(len(runs))} ({', '.join(labels)}) of {policy.kind}/{cfg.net} "
       f"({n_params:,} params each) in one program, steps {start}->{cfg.num_steps}")

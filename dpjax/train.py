@@ -238,10 +238,6 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
               dataset_meta={k: v for k, v in store.meta.items() if k != "per_episode"},
               n_train_episodes=int(len(train_eps)), n_val_episodes=int(len(val_eps)),
               data_fingerprint=td.fingerprint())
-  if is_main:
-    with open(os.path.join(cfg.workdir, "config.json"), "w") as f:
-      json.dump(cfg.to_dict(), f, indent=1, sort_keys=True)
-
   # ============================================================================ step
   train_step = step_lib.make_train_step(policy, tx, ema_cfg, lr_fn, cfg.batch_size, cfg.n_obs,
                                         cfg.horizon, batch_sharding)
@@ -272,13 +268,17 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
     return eval_record(evaluator.run(state.ema_params))
 
   # ============================================================================ loop
+  if is_main:  # only now: a run refused while being set up leaves no files behind
+    with open(os.path.join(cfg.workdir, "config.json"), "w") as f:
+      json.dump(cfg.to_dict(), f, indent=1, sort_keys=True)
   writer = _MetricsWriter(cfg.workdir, enabled=is_main)
   start = int(state.step)
   if start >= cfg.num_steps:
     log(f"run in {cfg.workdir} already finished ({start} >= {cfg.num_steps} steps)")
-  log(f"training {policy.kind}/{cfg.net} ({n_params:,} params) on {len(train_eps)} episodes "
-      f"({len(train_windows)} windows), {len(devices)} device(s) [{devices[0].platform}], "
-      f"batch {cfg.batch_size}, steps {start}->{cfg.num_steps}")
+  else:
+    log(f"training {policy.kind}/{cfg.net} ({n_params:,} params) on {len(train_eps)} episodes "
+        f"({len(train_windows)} windows), {len(devices)} device(s) [{devices[0].platform}], "
+        f"batch {cfg.batch_size}, steps {start}->{cfg.num_steps}")
   pending, last_good, t_log, s_log = [], resume_step, time.time(), start
   deadline = time.time() + cfg.time_limit if cfg.time_limit > 0 else None
   stop = _StopRequest(deadline)

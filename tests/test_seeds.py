@@ -166,6 +166,10 @@ def test_single_and_vmapped_runs_do_not_share_a_workdir(tmp_path):
   assert sorted(os.listdir(vm)) == before      # no lr_0.003_seed_0 left behind
   with pytest.raises(ValueError, match="holds the runs of a --seeds/--lrs set"):
     train.train(base.replace(workdir=str(vm)), log=_quiet)
+  from dpjax import checkpoint    # and evaluating the set's directory names its runs
+  with pytest.raises(checkpoint.CheckpointError, match=r"holds the runs of a --seeds/--lrs set "
+                     r"\(lr_0.0001_seed_0, lr_0.001_seed_0\); pass one of them, e.g. .*lr_0.0001"):
+    checkpoint.resolve_dir(str(vm))
   assert sorted(os.listdir(vm)) == before      # no checkpoints/ of a single run
   (vm / "lr_0.001_seed_0" / "checkpoints" / "6").mkdir()
   with pytest.raises(ValueError, match="different steps .* resume them one by one"):

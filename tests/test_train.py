@@ -188,7 +188,8 @@ print('processes', jax.process_count(), 'devices', len(jax.devices()),
 
 
 @pytest.mark.parametrize("case", ["unknown_flag", "missing_dataset", "nan_dataset", "bad_horizon",
-                                  "short_episodes", "zero_obs", "zero_ckpt_every"])
+                                  "short_episodes", "zero_obs", "zero_ckpt_every",
+                                  "eval_env_mismatch", "seeds_eval_env_mismatch"])
 def test_train_cli_rejects_bad_input(tmp_path, case):
   data = write_random(tmp_path / "data")
   args = ["-m", "dpjax.train", f"--workdir={tmp_path / 'run'}", f"--dataset={data}",
@@ -223,12 +224,18 @@ def test_train_cli_rejects_bad_input(tmp_path, case):
   elif case == "zero_ckpt_every":  # once a ZeroDivisionError traceback at the first step
     args.append("--ckpt_every=0")
     expect = "--ckpt_every=0 must be"
+  elif case in ("eval_env_mismatch", "seeds_eval_env_mismatch"):
+    # 3-D observations for an env that gives 5: found once the model exists (it once left the
+    # run's config.json behind)
+    args.append("--eval_env=pusht")
+    args += ["--seeds=0,1"] if case.startswith("seeds") else []
+    expect = "the env gives 5"
   r = _run(args)
   assert r.returncode != 0, r.stdout[-2000:]
   assert expect in (r.stderr + r.stdout).lower(), r.stderr[-2000:]
   assert "Traceback" not in r.stderr, r.stderr[-3000:]
-  if case != "unknown_flag":  # refused before anything is written: no empty run directory
-    assert not os.path.exists(tmp_path / "run")
+  if case != "unknown_flag":  # refused before anything is written: no run directory left
+    assert not os.path.exists(tmp_path / "run"), os.listdir(tmp_path / "run")
 
 
 @pytest.mark.parametrize("field,value", [
