@@ -385,7 +385,7 @@ def test_key_map_restricts_and_renames(tmp_path):
                                   np.concatenate([e["observation.environment_state"] for e in eps]))
     store = load_lerobot(root, key_map={"action": "act", "observation.state": "obs/s"})
     assert sorted(store.data) == ["act", "obs/s"]
-    with pytest.raises(DatasetError, match="key map \(--dataset_keys, --keys\) names features .*observation.nope"):
+    with pytest.raises(DatasetError, match=r"key map \(--dataset_keys, --keys\) names features .*observation.nope"):
         load_lerobot(root, key_map={"observation.nope": "x"})
     with pytest.raises(DatasetError, match="both map to key 'a'"):
         load_lerobot(root, key_map={"observation.state": "a", "next.reward": "a"})
