@@ -680,13 +680,9 @@ def _format_problems(bad: dict[str, str]) -> str:
 
 # ============================================================================ status
 def latest_step(workdir: str) -> int | None:
-  """The newest finished checkpoint's step: Orbax renames a checkpoint to its bare step number
-  only once it is completely written, so a listing is enough (and needs no JAX)."""
-  try:
-    steps = [int(n) for n in os.listdir(os.path.join(workdir, "checkpoints")) if n.isdigit()]
-  except FileNotFoundError:
-    return None
-  return max(steps) if steps else None
+  """The newest finished checkpoint's step, from the listing (needs no JAX)."""
+  from dpjax.seeds import saved_step
+  return saved_step(workdir)
 
 
 def _eval_summary(run: dict) -> dict | None:
