@@ -77,7 +77,8 @@ def _fmt(m, s=None, digits=3) -> str:
   return f"{m:.{digits}f}" if s is None else f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
-def _read_json_quiet(path: str):
+def read_json_quiet(path: str):
+  """The JSON at `path`, or None where it is missing or unreadable."""
   try:
     return _read_json(path)
   except (OSError, ValueError):
@@ -156,6 +157,12 @@ def eval_settings(run: dict) -> list[str] | None:
                                     if not a.startswith(("--checkpoint=", "--out="))]
 
 
+def eval_is_current(run: dict, record: dict) -> bool:
+  """Whether the evaluation a run's status record describes used the run's eval settings (a
+  record from before settings were recorded counts as current)."""
+  return record.get("eval_settings", eval_settings(run)) == eval_settings(run)
+
+
 def load_grid(grid_dir: str) -> dict:
   """The manifest with each run's summary (None plus a reason where results are missing)."""
   try:
@@ -184,9 +191,9 @@ def load_grid(grid_dir: str) -> dict:
             lat = _sweep_latency(run, summary, grid_dir, recorded)
             summary = dict(summary, latency_ms=lat) if lat is not None else summary
           entry["summary"] = summary
-          rec = run.get("workdir") and _read_json_quiet(os.path.join(
+          rec = run.get("workdir") and read_json_quiet(os.path.join(
               _resolve(run["workdir"], grid_dir, recorded), "status.json")) or {}
-          if rec.get("eval_settings", eval_settings(run)) != eval_settings(run):
+          if not eval_is_current(run, rec):
             entry["summary"] = None
             entry["reason"] = (f"{path} was written with other eval settings "
                                f"({' '.join(rec['eval_settings'])}); launch the grid again to "

@@ -139,9 +139,10 @@ def _train_seeds(cfg, log, stop_at):
     raise ValueError("--workdir and --dataset are required")
   labels = [_label(cfg, r) for r in runs]
   # Checked before anything is created: a refused command leaves the workdir as it was.
-  if saved_step(cfg.workdir) is not None:
+  single = saved_step(cfg.workdir)
+  if single is not None:
     raise ValueError(f"--workdir={cfg.workdir} holds a single run (checkpoints at step "
-                     f"{saved_step(cfg.workdir)}); the runs of --seeds/--lrs each get a "
+                     f"{single}); the runs of --seeds/--lrs each get a "
                      f"sub-directory of their own, so give them another --workdir")
   resume = [saved_step(r.workdir) for r in runs]
   if len(set(resume)) != 1:
@@ -213,7 +214,7 @@ def _train_seeds(cfg, log, stop_at):
                 dataset=os.path.abspath(cfg.dataset),
                 dataset_meta={k: v for k, v in d.store.meta.items() if k != "per_episode"},
                 n_train_episodes=int(len(d.train_eps)), n_val_episodes=int(len(d.val_eps)),
-                data_fingerprint=d.fingerprint(), **trained_with)
+                data_fingerprint=d.fingerprint, **trained_with)
            for r, n, d in zip(runs, normalizers, datas)]
   # ============================================================================ step
   one_step = step_lib.make_vmappable_train_step(policy, opt_cfg, ema_cfg, cfg.batch_size,

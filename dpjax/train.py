@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import math
 import os
@@ -102,7 +103,7 @@ def check_resumed_data(meta: dict, td: "TrainingData", cfg) -> None:
       raise ValueError(f"--workdir={cfg.workdir} was trained on {int(want)}-D {what}s per step, "
                        f"but --dataset={cfg.dataset} gives {int(have_dims[key])}-D ones (another "
                        f"dataset or --obs_keys); use a new --workdir")
-  want, have = meta.get("data_fingerprint"), td.fingerprint()
+  want, have = meta.get("data_fingerprint"), td.fingerprint
   if want is not None and want != have:
     raise ValueError(
         f"--dataset={cfg.dataset} is not the data {cfg.workdir} was trained on "
@@ -237,7 +238,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
               action_dim=int(action_dim), n_params=n_params, dataset=os.path.abspath(cfg.dataset),
               dataset_meta={k: v for k, v in store.meta.items() if k != "per_episode"},
               n_train_episodes=int(len(train_eps)), n_val_episodes=int(len(val_eps)),
-              data_fingerprint=td.fingerprint())
+              data_fingerprint=td.fingerprint)
   # ============================================================================ step
   train_step = step_lib.make_train_step(policy, tx, ema_cfg, lr_fn, cfg.batch_size, cfg.n_obs,
                                         cfg.horizon, batch_sharding)
@@ -365,6 +366,7 @@ class TrainingData:
   val_windows: Any
   images: Any = None        # image obs key -> uint8 [N, R, R, 3] (image policies), else {}
 
+  @functools.cached_property
   def fingerprint(self) -> dict:
     """What identifies the data a run trains on, wherever it lives: its sizes and a digest of
     its episode boundaries, low-dim observations and actions (images are rendered from those

@@ -693,11 +693,8 @@ def _eval_summary(run: dict) -> dict | None:
 
 
 def _read_json_quiet(path: str):
-  try:
-    with open(path) as f:
-      return json.load(f)
-  except (OSError, ValueError):
-    return None
+  from dpjax.report import read_json_quiet
+  return read_json_quiet(path)
 
 
 def read_record(run: dict) -> dict:
@@ -725,8 +722,8 @@ def run_status(run: dict, slurm: dict | None = None) -> dict:
   if pruned:  # finished, then its checkpoints were deleted to free disk: the results stand
     step = rec["eval_step"]
   trained = step is not None and step >= run["num_steps"]
-  from dpjax.report import eval_settings
-  current = rec.get("eval_settings", eval_settings(run)) == eval_settings(run)
+  from dpjax.report import eval_is_current
+  current = eval_is_current(run, rec)
   evaluated = run.get("eval_cmd") is None or (
       summary is not None and rec.get("eval_step", step) == step and current)
   status = ("finished" if trained and evaluated else "trained" if trained
@@ -1206,9 +1203,9 @@ def run_task(grid_dir: str, index: int) -> int:
         continue
       if r.get("eval_cmd"):
         summary = os.path.join(r["eval_dir"], "eval.json")
-        from dpjax.report import eval_settings
-        stale = rec.get("eval_settings", eval_settings(r)) != eval_settings(r)
-        if (r["name"] in trained_now or rec.get("eval_step") != step or stale
+        from dpjax.report import eval_is_current
+        if (r["name"] in trained_now or rec.get("eval_step") != step
+            or not eval_is_current(r, rec)
             or not os.path.exists(summary)):
           with contextlib.suppress(FileNotFoundError):
             os.remove(summary)  # a stale result must not outlive a failed re-evaluation
