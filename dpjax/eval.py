@@ -4,8 +4,9 @@
 
 Physics, observation history, policy (DDIM or DDPM, receding horizon) and metrics run inside one
 `lax.scan` (dpjax.rollout); the host sees only the final per-episode metrics. Writes
-`eval.json` (summary + per-episode results + timings) and `rollouts.png` (an image strip of a few
-episodes) to --out (default: CHECKPOINT/eval). The summary's `latency_ms` is the median wall time
+`eval.json` (summary + per-episode results + timings), `rollouts.png` (an image strip of a few
+episodes) and, with --videos=N, `videos/episode_000.mp4`... (the first N episodes, one frame per
+control step, rendered from the states the evaluation kept) to --out (default: CHECKPOINT/eval). The summary's `latency_ms` is the median wall time
 of one action chunk at batch 1 after compilation (dpjax.latency): the per-replan cost on a robot.
 """
 from __future__ import annotations
@@ -37,6 +38,10 @@ def define_flags():
   flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/eval)")
   flags.DEFINE_integer("strip_episodes", 4, "episodes shown in rollouts.png (0 = none)",
                        lower_bound=0)
+  flags.DEFINE_integer("videos", 0, "episodes written as mp4 videos to OUT/videos, one frame "
+                       "per control step (needs PyAV: pip install 'dpjax[video]')", lower_bound=0)
+  flags.DEFINE_integer("video_size", 256, "video frame width and height in px (even)",
+                       lower_bound=16)
   flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls behind latency_ms",
                        lower_bound=1)
 
@@ -147,21 +152,73 @@ class Evaluator:
     return summary
 
 
+def render_states(env, vecs, chunk: int = 32):
+  """uint8 [K, H, W, 3] frames of K state vectors [K, S], rendered `chunk` at a time by one
+  compiled program (op-by-op vmap would compile each primitive on its own; one call over every
+  frame of several videos would hold all their float intermediates at once)."""
+  import jax
+  import jax.numpy as jnp
+  import numpy as np
+  vecs = np.asarray(vecs)
+  n = vecs.shape[0]
+  chunk = min(chunk, n)
+  padded = np.concatenate([vecs, np.repeat(vecs[-1:], (-n) % chunk, 0)])
+  render = jax.jit(jax.vmap(lambda v: env.render(env.reset_to_state(v))))
+  return np.concatenate([np.asarray(render(jnp.asarray(padded[i:i + chunk])))
+                         for i in range(0, len(padded), chunk)])[:n]
+
+
 def rollout_strip(env, states, lengths, n_frames: int = 8):
   """An image [episodes rows x n_frames] of evenly spaced frames of evaluated episodes, rendered
   from their state vectors: ``states`` [T, N, S] (a rollout's 'kept_states'), ``lengths`` [N]."""
-  import jax
-  import jax.numpy as jnp
   import numpy as np
   from dpjax import media
   states, lengths = np.asarray(states), np.asarray(lengths)
   n_episodes = states.shape[1]
   vecs = np.stack([states[np.linspace(0, max(int(lengths[ep]) - 1, 0), n_frames).astype(int), ep]
                    for ep in range(n_episodes)])                     # [N, F, S]
-  # One compiled render of every frame (op-by-op vmap compiles each primitive on its own).
-  render = jax.jit(jax.vmap(lambda v: env.render(env.reset_to_state(v))))
-  imgs = np.asarray(render(jnp.asarray(vecs.reshape((-1,) + vecs.shape[2:]))))
+  imgs = render_states(env, vecs.reshape((-1,) + vecs.shape[2:]), chunk=len(vecs) * n_frames)
   return media.tile(imgs.reshape((n_episodes, n_frames) + imgs.shape[1:]))
+
+
+def video_env(name: str, size: int):
+  """Env `name` rendering at `size` px, for videos of evaluated episodes (its state vectors are
+  those of any other config of the env), or an error saying why it cannot render them."""
+  import dataclasses
+  import envs
+  if size % 2:
+    raise ValueError(f"--video_size={size}: must be even (H.264 in yuv420p)")
+  fields = {f.name for f in dataclasses.fields(envs.default_config(name))}
+  if "render_size" not in fields:
+    raise ValueError(f"--videos: env {name!r} has no renderer (no render_size in its config)")
+  env = envs.make(name, render_size=size)
+  missing = [m for m in ("render", "state_vector", "reset_to_state") if not hasattr(env, m)]
+  if missing:
+    raise ValueError(f"--videos: env {name!r} cannot render its evaluated states (no {missing})")
+  return env
+
+
+def write_videos(env, states, finals, lengths, out_dir: str, fps: float) -> list[str]:
+  """mp4 files of evaluated episodes, `out_dir`/episode_000.mp4...: episode i's frames are its
+  `lengths[i]` states before each step (``states`` [T, N, S], a rollout's 'kept_states') and the
+  state after its last step (``finals`` [N, S], 'kept_final'). Videos of an earlier evaluation
+  in `out_dir` are replaced."""
+  import glob
+  import numpy as np
+  from dpjax import media
+  states, finals, lengths = np.asarray(states), np.asarray(finals), np.asarray(lengths)
+  vecs = [np.concatenate([states[:int(lengths[i]), i], finals[i:i + 1]])
+          for i in range(states.shape[1])]
+  frames = render_states(env, np.concatenate(vecs))
+  os.makedirs(out_dir, exist_ok=True)
+  for old in glob.glob(os.path.join(out_dir, "episode_*.mp4")):
+    os.remove(old)
+  paths, start = [], 0
+  for i, v in enumerate(vecs):
+    paths.append(os.path.join(out_dir, f"episode_{i:03d}.mp4"))
+    media.encode_video(paths[-1], frames[start:start + len(v)], fps)
+    start += len(v)
+  return paths
 
 
 def main(argv):
@@ -195,12 +252,17 @@ def _main():
   env = make_env(env_name, policy)
   out = FLAGS.out or os.path.join(checkpoint.resolve_dir(FLAGS.checkpoint), "..", "eval")
   out = cli.ensure_dir(os.path.abspath(out), "--out")
-  # The strip shows the first evaluated episodes: the evaluation keeps their state vectors, so
-  # no second rollout program is compiled for it.
+  # The strip and the videos show the first evaluated episodes: the evaluation keeps their state
+  # vectors, so no second rollout program is compiled for them.
   strip = FLAGS.strip_episodes if hasattr(env, "render") and hasattr(env, "state_vector") else 0
-  ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed, keep_states=strip)
+  n_videos = min(FLAGS.videos, FLAGS.episodes)
+  if n_videos:  # checked before the evaluation runs, so a missing extra or renderer costs nothing
+    media.require_av("--videos")
+    vid_env = video_env(env_name, FLAGS.video_size)
+  ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed,
+                 keep_states=max(strip, n_videos))
   result, elapsed = ev.run_full(params)
-  kept = result.pop("kept_states", None)
+  kept, kept_final = result.pop("kept_states", None), result.pop("kept_final", None)
   from dpjax import latency, rollout as rollout_lib
   summary = rollout_lib.summarize(result)
   summary.update(latency.chunk_latency(policy, params, FLAGS.latency_iters))
@@ -217,14 +279,19 @@ def _main():
     summary.update(modes)
   with open(os.path.join(out, "eval.json"), "w") as f:
     json.dump({"summary": summary, "episodes": per_episode}, f)
-  if kept is not None:
-    img = rollout_strip(env, kept, result["length"][:kept.shape[1]])
+  if strip:
+    img = rollout_strip(env, kept[:, :strip], result["length"][:strip])
     media.write_png(os.path.join(out, "rollouts.png"), img)
   print(format_table([summary]))
   for k in ("mode_shares", "mode_shares_p2"):
     if k in summary:
       print(f"{k}: " + ", ".join(f"{n} {v:.3f}" for n, v in summary[k].items()))
   print(f"wrote {out}/eval.json")
+  if n_videos:
+    paths = write_videos(vid_env, kept[:, :n_videos], kept_final[:n_videos],
+                         result["length"][:n_videos], os.path.join(out, "videos"),
+                         fps=1.0 / env.control_dt)
+    print(f"wrote {len(paths)} videos to {os.path.dirname(paths[0])}")
 
 
 def format_table(rows: list[dict]) -> str:

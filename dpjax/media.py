@@ -1,10 +1,50 @@
-"""Image strips of rollouts as PNG, written with zlib alone (no imaging dependency)."""
+"""Pictures of rollouts: image strips as PNG, written with zlib alone (no imaging dependency),
+and videos, encoded with PyAV (the optional `dpjax[video]` extra; LeRobot's video features use
+the same encoder)."""
 from __future__ import annotations
 
+import fractions
 import struct
 import zlib
 
 import numpy as np
+
+
+class MissingDependencyError(ImportError):
+  """An optional dependency (pyarrow, PyAV) needed for this operation is absent."""
+
+
+def require_av(what: str):
+  """The PyAV module, or an error saying that `what` needs it and how to install it."""
+  try:
+    import av
+  except ImportError as e:
+    raise MissingDependencyError(f"{what} needs PyAV: pip install 'dpjax[video]'") from e
+  return av
+
+
+def encode_video(path: str, frames: np.ndarray, fps: float, codec: str = "libx264",
+                 pix_fmt: str = "yuv420p", options: dict[str, str] | None = None) -> None:
+  """Encode uint8 [T, H, W, 3] RGB frames into a standalone video file, pts = frame number.
+  (yuv420p, the default that every player shows, needs an even width and height.)"""
+  av = require_av(f"writing video {path}")
+  frames = np.asarray(frames)
+  if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
+    raise ValueError(f"expected uint8 [T, H, W, 3] frames, got {frames.dtype} {frames.shape}")
+  container = av.open(path, "w")
+  try:
+    stream = container.add_stream(codec, rate=fractions.Fraction(fps).limit_denominator(100000))
+    stream.width, stream.height, stream.pix_fmt = int(frames.shape[2]), int(frames.shape[1]), pix_fmt
+    stream.options = dict(options or {})
+    for i, img in enumerate(frames):
+      frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
+      frame.pts = i
+      for packet in stream.encode(frame):
+        container.mux(packet)
+    for packet in stream.encode():
+      container.mux(packet)
+  finally:
+    container.close()
 
 
 def write_png(path: str, image: np.ndarray) -> None:

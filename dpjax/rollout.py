@@ -43,8 +43,9 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
   'state': [T, N, ...] (env.state_vector of each frame, where the env has it)}
   where frame t holds the observation the policy saw and the action it took at step t.
   keep_states=k > 0 (without record) adds 'kept_states' [T, k, ...]: the state vectors of the
-  first k episodes' frames, e.g. to render a strip of evaluated episodes without a second,
-  recording rollout program.
+  first k episodes' frames, and 'kept_final' [k, ...]: their states after the last step (held
+  from the step that ended the episode), e.g. to render a strip or videos of evaluated episodes
+  without a second, recording rollout program.
   Call it under `jax.jit` (static: env, policy, n_episodes, n_steps, record, keep_states).
   """
   n_steps = int(n_steps or env.episode_length)
@@ -115,6 +116,8 @@ def rollout(env, policy, params, rng, n_episodes: int, n_steps: int | None = Non
     result["final_policy_state"] = final["policy"]
   elif keep_states:
     result["kept_states"] = frames["kept_states"]
+    result["kept_final"] = jax.vmap(env.state_vector)(
+        jax.tree.map(lambda x: x[:keep_states], final["env"]))
   return result
 
 

@@ -41,7 +41,7 @@ def test_collect_train_eval_beats_untrained(tmp_path):
   out = tmp_path / "eval"
   r = subprocess.run([sys.executable, "-m", "dpjax.eval", f"--checkpoint={cfg.workdir}",
                       "--env=pusht", "--episodes=32", "--steps=300", f"--out={out}",
-                      "--strip_episodes=2"], cwd=ROOT, capture_output=True, text=True,
+                      "--strip_episodes=2", "--videos=2"], cwd=ROOT, capture_output=True, text=True,
                      env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"), timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
   with open(out / "eval.json") as f:
@@ -55,6 +55,24 @@ def test_collect_train_eval_beats_untrained(tmp_path):
   # The CLI's default eval seed, and its program (it keeps the strip episodes' states), so the
   # test run's compilation cache serves this compile.
   ev = eval_lib.Evaluator("pusht", policy, 32, seed=100_000, keep_states=2)
-  untrained = ev.run(untrained_params)["mean_max_coverage"]
+  untrained_result, _ = ev.run_full(untrained_params)
+  untrained = float(np.mean(untrained_result["max_coverage"]))
   # Measured: ~0.24 trained vs ~0.10 untrained mean max coverage over the same 32 reset states.
   assert np.isfinite(trained) and trained > untrained + 0.07, (trained, untrained)
+
+  # The videos of the first two episodes: one frame per control step and one after the last, at
+  # the control rate, and they start from those episodes' reset states (the same for any
+  # parameters: the untrained evaluation's first kept states), rendered at --video_size.
+  import av
+  render = eval_lib.video_env("pusht", 256)
+  first = eval_lib.render_states(render, untrained_result["kept_states"][0])
+  for i in range(2):
+    with av.open(str(out / "videos" / f"episode_{i:03d}.mp4")) as c:
+      assert c.streams.video[0].average_rate == 10
+      frames = np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
+    assert frames.shape == (result["episodes"]["length"][i] + 1, 256, 256, 3), frames.shape
+    err = np.abs(frames[0].astype(float) - first[i]).mean()
+    # H.264 is lossy: measured ~0.3 levels mean error, ~5.8 against the other episode's start
+    assert err < 1.5, (i, err)
+    assert np.abs(frames[-1].astype(float) - first[i]).mean() > 3 * err  # and the scene moved
+  assert np.abs(first[0].astype(float) - first[1]).mean() > 3.0   # two different episodes

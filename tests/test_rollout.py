@@ -107,8 +107,9 @@ def test_recorded_trajectory_is_what_the_policy_saw_and_did():
 
 
 def test_kept_states_are_the_first_episodes_recorded_states():
-  """keep_states=k (what the eval CLI renders its strip from) returns the recorded state vectors
-  of the first k episodes and leaves every per-episode metric as without it."""
+  """keep_states=k (what the eval CLI renders its strip and videos from) returns the recorded
+  state vectors of the first k episodes and their final states, and leaves every per-episode
+  metric as without it."""
   from dpjax import rollout
   table = np.stack([np.arange(1.0, 21.0), -np.ones(20), np.full(20, 0.5)])
   run = lambda **kw: jax.jit(lambda: rollout.rollout(
@@ -119,6 +120,8 @@ def test_kept_states_are_the_first_episodes_recorded_states():
   x_before = np.concatenate([[0.0], np.cumsum(-np.ones(14))])
   x_before[T_CAP:] = x_before[T_CAP]
   np.testing.assert_allclose(kept["kept_states"][:, 1, 0], x_before)
+  # The states after the last step: the episodes end at the cap, x = the sum of T_CAP actions.
+  np.testing.assert_allclose(kept["kept_final"][:, 0], table[:2, :T_CAP].sum(1))
   for k, v in plain.items():
     np.testing.assert_array_equal(kept[k], v)
 

@@ -322,6 +322,25 @@ def test_eval_cli_reports_chunk_latency(ckpt, tmp_path):
   assert "chunk ms" in r.stdout
 
 
+def test_eval_cli_refuses_videos_it_cannot_write_before_evaluating(ckpt, tmp_path):
+  """--videos where the env has no renderer (the toy), where PyAV is missing, or at an odd size:
+  one error line, exit status 1, before the evaluation runs (no eval.json)."""
+  import re
+  cases = (("", ["--videos=1"], r"env '_sweep_toy' has no renderer"),
+           ("sys.modules['av'] = None; ", ["--videos=1"],
+            r"--videos needs PyAV: pip install 'dpjax\[video\]'"),
+           ("", ["--videos=1", "--video_size=99"], r"--video_size=99: must be even"))
+  for i, (pre, args, want) in enumerate(cases):
+    out = tmp_path / str(i)
+    r = subprocess.run([sys.executable, "-c", "import sys; " + pre + LAUNCH, "dpjax.eval",
+                        f"--checkpoint={ckpt}", "--episodes=2", f"--out={out}"] + args,
+                       cwd=ROOT, capture_output=True, text=True, timeout=300,
+                       env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"))
+    last = r.stderr.strip().splitlines()[-1]
+    assert r.returncode == 1 and last.startswith("error: ") and re.search(want, last), r.stderr
+    assert not (out / "eval.json").exists()
+
+
 # ============================================================================ reports
 # Synthetic grid: success / coverage / smoothness per (num_inference_steps, n_action) over seeds.
 SUCCESS = {(2, 4): [0.2, 0.4, 0.6], (2, 8): [0.1, 0.1, 0.4], (8, 4): [0.5, 0.7, 0.9],

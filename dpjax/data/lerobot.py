@@ -46,7 +46,6 @@ imported only inside the functions that need them.
 
 from __future__ import annotations
 
-import fractions
 import glob
 import json
 import math
@@ -60,6 +59,7 @@ import numpy as np
 
 from dpjax.data.episodes import (PER_EPISODE_KEY, DatasetError, EpisodeStore, fsync_tree,
                                  install_dir, validate)
+from dpjax.media import MissingDependencyError, encode_video, require_av
 
 CODEBASE_VERSION = "v3.0"
 LEGACY_VERSIONS = ("v2.0", "v2.1")
@@ -99,8 +99,6 @@ _OBS_KEY_PREFIX = "obs/"
 _MB = 1024**2
 
 
-class MissingDependencyError(ImportError):
-    """An optional dependency (pyarrow, PyAV) needed for this operation is absent."""
 
 
 def _require_pyarrow():
@@ -115,14 +113,6 @@ def _require_pyarrow():
     return pa, pc, pq
 
 
-def _require_av(what: str):
-    try:
-        import av
-    except ImportError as e:
-        raise MissingDependencyError(
-            f"{what} needs PyAV: pip install 'dpjax[video]'"
-        ) from e
-    return av
 
 
 class _PathExistsError(DatasetError, FileExistsError):
@@ -310,7 +300,7 @@ def _feature_shape(arr: np.ndarray) -> list[int]:
 
 def _decode_image_column(column, hwc: tuple[int, int, int], root: str, where: str) -> np.ndarray:
     """Decodes an ``image`` feature column (struct {bytes, path}) to uint8 [n, H, W, C]."""
-    av = _require_av(f"decoding image feature ({where})")
+    av = require_av(f"decoding image feature ({where})")
     h, w, c = hwc
     fmt = {1: "gray", 3: "rgb24"}.get(c)
     if fmt is None:
@@ -361,7 +351,7 @@ def _decode_video(path: str, queries: np.ndarray, fps: float, hwc: tuple[int, in
     A query without a decoded frame within half a frame period is an error, so
     missing or misaligned video is caught rather than silently repeated.
     """
-    av = _require_av(f"decoding video ({where})")
+    av = require_av(f"decoding video ({where})")
     h, w, c = hwc
     fmt = {1: "gray", 3: "rgb24"}.get(c)
     if fmt is None:
@@ -817,7 +807,7 @@ def load_lerobot(
         if not info.get("video_path"):
             raise DatasetError(f"{os.path.join(root, INFO_PATH)}: video features {video_features} "
                                f"but no 'video_path' template")
-        _require_av(f"video features {video_features}")
+        require_av(f"video features {video_features}")
 
     if version == CODEBASE_VERSION:
         rows = _episodes_v3(pa, pq, root, info, video_features)
@@ -941,25 +931,6 @@ def _stats_shape(arr: np.ndarray, video: bool) -> list[int]:
     return [arr.shape[-1], 1, 1] if video else _feature_shape(arr)
 
 
-def _encode_episode_video(av, path: str, frames: np.ndarray, fps: float, codec: str,
-                          pix_fmt: str, options: dict[str, str]) -> None:
-    """Encodes uint8 [T, H, W, 3] frames into a standalone video file, pts = frame number."""
-    container = av.open(path, "w")
-    try:
-        stream = container.add_stream(codec, rate=fractions.Fraction(fps).limit_denominator(100000))
-        stream.width, stream.height, stream.pix_fmt = int(frames.shape[2]), int(frames.shape[1]), pix_fmt
-        stream.options = dict(options)
-        for i, img in enumerate(frames):
-            frame = av.VideoFrame.from_ndarray(np.ascontiguousarray(img), format="rgb24")
-            frame.pts = i
-            for packet in stream.encode(frame):
-                container.mux(packet)
-        for packet in stream.encode():
-            container.mux(packet)
-    finally:
-        container.close()
-
-
 def _concat_videos(av, inputs: list[str], offsets_s: list[float], out_path: str) -> None:
     """Remuxes same-settings video files back to back (no re-encoding), shifting timestamps.
 
@@ -1003,7 +974,7 @@ def _write_video_files(av, tmp: str, feature: str, arr: np.ndarray, starts: np.n
         ep_files, sizes = [], []
         for ep, (s, n) in enumerate(zip(starts, lengths)):
             p = os.path.join(scratch, f"episode_{ep:06d}.mp4")
-            _encode_episode_video(av, p, arr[int(s):int(s + n)], fps, codec, pix_fmt, options)
+            encode_video(p, arr[int(s):int(s + n)], fps, codec, pix_fmt, options)
             ep_files.append(p)
             sizes.append(os.path.getsize(p))
         with av.open(ep_files[0]) as probe:
@@ -1162,7 +1133,7 @@ def save_lerobot(
                 raise DatasetError(f"{where}: video key '{k}' must be uint8 [N, H, W, 3], got "
                                    f"{store.data[k].dtype}{list(store.data[k].shape)}")
     pa, _, pq = _require_pyarrow()
-    av = _require_av(f"writing video keys {videos} (or pass video_keys=[] to store them in parquet)") \
+    av = require_av(f"writing video keys {videos} (or pass video_keys=[] to store them in parquet)") \
         if videos else None
 
     # Feature names and specs.
