@@ -42,6 +42,8 @@ def define_flags():
                        "per control step (needs PyAV: pip install 'dpjax[video]')", lower_bound=0)
   flags.DEFINE_integer("video_size", 256, "video frame width and height in px (even)",
                        lower_bound=16)
+  flags.DEFINE_string("video_camera", "", "a model camera to ray-cast the videos from (arm, "
+                      "hand: 'front', 'top'); default: the env's top-down render()")
   flags.DEFINE_integer("latency_iters", 5, "timed batch-1 chunk calls behind latency_ms",
                        lower_bound=1)
 
@@ -152,10 +154,11 @@ class Evaluator:
     return summary
 
 
-def render_states(env, vecs, chunk: int = 32):
-  """uint8 [K, H, W, 3] frames of K state vectors [K, S], rendered `chunk` at a time by one
-  compiled program (op-by-op vmap would compile each primitive on its own; one call over every
-  frame of several videos would hold all their float intermediates at once)."""
+def render_states(env, vecs, chunk: int = 32, camera: str = ""):
+  """uint8 [K, H, W, 3] frames of K state vectors [K, S] by env.render, or ray-cast from model
+  camera `camera`, rendered `chunk` at a time by one compiled program (op-by-op vmap would
+  compile each primitive on its own; one call over every frame of several videos would hold all
+  their float intermediates at once)."""
   import jax
   import jax.numpy as jnp
   import numpy as np
@@ -163,7 +166,11 @@ def render_states(env, vecs, chunk: int = 32):
   n = vecs.shape[0]
   chunk = min(chunk, n)
   padded = np.concatenate([vecs, np.repeat(vecs[-1:], (-n) % chunk, 0)])
-  render = jax.jit(jax.vmap(lambda v: env.render(env.reset_to_state(v))))
+  if camera:
+    frame = lambda v: env.render_camera(env.reset_to_state(v), camera)[0]
+  else:
+    frame = lambda v: env.render(env.reset_to_state(v))
+  render = jax.jit(jax.vmap(frame))
   return np.concatenate([np.asarray(render(jnp.asarray(padded[i:i + chunk])))
                          for i in range(0, len(padded), chunk)])[:n]
 
@@ -181,9 +188,10 @@ def rollout_strip(env, states, lengths, n_frames: int = 8):
   return media.tile(imgs.reshape((n_episodes, n_frames) + imgs.shape[1:]))
 
 
-def video_env(name: str, size: int):
-  """Env `name` rendering at `size` px, for videos of evaluated episodes (its state vectors are
-  those of any other config of the env), or an error saying why it cannot render them."""
+def video_env(name: str, size: int, camera: str = ""):
+  """Env `name` rendering at `size` px (from model camera `camera`, if given), for videos of
+  evaluated episodes (its state vectors are those of any other config of the env), or an error
+  saying why it cannot render them."""
   import dataclasses
   import envs
   if size % 2:
@@ -195,21 +203,27 @@ def video_env(name: str, size: int):
   missing = [m for m in ("render", "state_vector", "reset_to_state") if not hasattr(env, m)]
   if missing:
     raise ValueError(f"--videos: env {name!r} cannot render its evaluated states (no {missing})")
+  if camera:
+    names = getattr(env, "camera_names", ())
+    if camera not in names:
+      raise ValueError(f"--video_camera={camera}: env {name!r} has "
+                       + (f"the cameras {list(names)}" if names else "no model cameras"))
   return env
 
 
-def write_videos(env, states, finals, lengths, out_dir: str, fps: float) -> list[str]:
+def write_videos(env, states, finals, lengths, out_dir: str, fps: float,
+                 camera: str = "") -> list[str]:
   """mp4 files of evaluated episodes, `out_dir`/episode_000.mp4...: episode i's frames are its
   `lengths[i]` states before each step (``states`` [T, N, S], a rollout's 'kept_states') and the
-  state after its last step (``finals`` [N, S], 'kept_final'). Videos of an earlier evaluation
-  in `out_dir` are replaced."""
+  state after its last step (``finals`` [N, S], 'kept_final'), by env.render or from model
+  camera `camera`. Videos of an earlier evaluation in `out_dir` are replaced."""
   import glob
   import numpy as np
   from dpjax import media
   states, finals, lengths = np.asarray(states), np.asarray(finals), np.asarray(lengths)
   vecs = [np.concatenate([states[:int(lengths[i]), i], finals[i:i + 1]])
           for i in range(states.shape[1])]
-  frames = render_states(env, np.concatenate(vecs))
+  frames = render_states(env, np.concatenate(vecs), camera=camera)
   os.makedirs(out_dir, exist_ok=True)
   for old in glob.glob(os.path.join(out_dir, "episode_*.mp4")):
     os.remove(old)
@@ -256,9 +270,12 @@ def _main():
   # vectors, so no second rollout program is compiled for them.
   strip = FLAGS.strip_episodes if hasattr(env, "render") and hasattr(env, "state_vector") else 0
   n_videos = min(FLAGS.videos, FLAGS.episodes)
+  if FLAGS.video_camera and not n_videos:
+    raise ValueError(f"--video_camera={FLAGS.video_camera} picks the camera of --videos: pass "
+                     "--videos=N too")
   if n_videos:  # checked before the evaluation runs, so a missing extra or renderer costs nothing
     media.require_av("--videos")
-    vid_env = video_env(env_name, FLAGS.video_size)
+    vid_env = video_env(env_name, FLAGS.video_size, FLAGS.video_camera)
   ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed,
                  keep_states=max(strip, n_videos))
   result, elapsed = ev.run_full(params)
@@ -290,7 +307,7 @@ def _main():
   if n_videos:
     paths = write_videos(vid_env, kept[:, :n_videos], kept_final[:n_videos],
                          result["length"][:n_videos], os.path.join(out, "videos"),
-                         fps=1.0 / env.control_dt)
+                         fps=1.0 / env.control_dt, camera=FLAGS.video_camera)
     print(f"wrote {len(paths)} videos to {os.path.dirname(paths[0])}")
 
 

@@ -341,6 +341,16 @@ def test_eval_cli_refuses_videos_it_cannot_write_before_evaluating(ckpt, tmp_pat
     assert not (out / "eval.json").exists()
 
 
+def test_video_cameras_are_checked_against_the_env():
+  from dpjax import eval as eval_lib
+  with pytest.raises(ValueError, match="env 'pusht' has no model cameras"):
+    eval_lib.video_env("pusht", 64, "front")
+  with pytest.raises(ValueError, match=r"--video_camera=side: env 'arm_block_push' has the "
+                                       r"cameras \['front', 'top'\]"):
+    eval_lib.video_env("arm_block_push", 64, "side")
+  assert eval_lib.video_env("hand_reorient", 64, "front").config.render_size == 64
+
+
 # ============================================================================ reports
 # Synthetic grid: success / coverage / smoothness per (num_inference_steps, n_action) over seeds.
 SUCCESS = {(2, 4): [0.2, 0.4, 0.6], (2, 8): [0.1, 0.1, 0.4], (8, 4): [0.5, 0.7, 0.9],

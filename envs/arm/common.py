@@ -20,7 +20,7 @@ import numpy as np
 from mujoco import mjx
 
 from envs import base
-from envs.arm import camera as camera_lib
+from envs import camera as camera_lib
 from envs.arm import robot as robot_lib
 
 
@@ -75,7 +75,7 @@ class ImageConfig:
   # Compute obs['image'] every step, and the side (px) of it, of `render` and of the cameras.
   image_obs: bool = False
   render_size: int = 96
-  # Model cameras ('top', 'front') ray-cast every step into obs['image_<name>'] (envs/arm/camera.py).
+  # Model cameras ('top', 'front') ray-cast every step into obs['image_<name>'] (envs/camera.py).
   cameras: tuple = ()
 
 
@@ -92,7 +92,7 @@ class ArmTask(base.Env):
     self._cameras = {name: camera_lib.RayCamera(m, self.robot.model, name, self.config.render_size)
                      for name in self.config.cameras}
 
-  # ---- ray-cast camera images (envs/arm/camera.py) -------------------------------------------
+  # ---- ray-cast camera images (envs/camera.py) -------------------------------------------
   def _camera_shapes(self) -> dict[str, tuple[int, ...]]:
     s = self.config.render_size
     return {f"image_{name}": (s, s, 3) for name in self._cameras}

@@ -4,6 +4,22 @@ from __future__ import annotations
 import jax.numpy as jnp
 from mujoco import mjx
 
+from envs import camera as camera_lib
+
+
+class ModelCameras:
+  """The model's cameras ('front', 'top' in hand.xml), ray-cast (envs/camera.py): for a hand env
+  with `mj_model`, `mjx_model`, `config.render_size` and its mjx.Data in pipeline_state['data']."""
+
+  @property
+  def camera_names(self) -> tuple[str, ...]:
+    return tuple(self.mj_model.camera(i).name for i in range(self.mj_model.ncam))
+
+  def render_camera(self, state, name: str):
+    """(uint8 [S, S, 3] colour, float32 [S, S] depth in m) of camera `name` at ``render_size``."""
+    cam = camera_lib.RayCamera(self.mj_model, self.mjx_model, name, self.config.render_size)
+    return cam.render(state.pipeline_state["data"])
+
 
 def data_from_vector(mj_model, mjx_model, vec):
   """mjx.Data from the leading ``[qpos, qvel, ctrl]`` of a state vector (after ``mjx.forward``),

@@ -59,10 +59,10 @@ class RelocateConfig:
   target_z: tuple = (0.15, 0.25)   # target height range (m above the table)
   success_radius: float = 0.05     # m: "within 5 cm of the target"
   hold_steps: int = 10             # consecutive control steps within the radius (0.5 s)
-  render_size: int = 96            # top-down raster side (pixels)
+  render_size: int = 96            # side in pixels of render() (top-down raster) and render_camera()
 
 
-class HandRelocateEnv(base.Env):
+class HandRelocateEnv(common.ModelCameras, base.Env):
   """The relocate task (module docstring)."""
 
   def __init__(self, config: RelocateConfig | None = None):

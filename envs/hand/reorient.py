@@ -68,10 +68,10 @@ class ReorientConfig:
   target_angle: tuple = (0.6, 1.6)  # |target yaw change| range (rad), sign random
   success_angle: float = 0.4       # rad: "orientation error below 0.4 rad"
   drop_height: float = 0.02        # m: a cube centre this far below the palm surface is dropped
-  render_size: int = 96            # top-down raster side (pixels)
+  render_size: int = 96            # side in pixels of render() (top-down raster) and render_camera()
 
 
-class HandReorientEnv(base.Env):
+class HandReorientEnv(common.ModelCameras, base.Env):
   """The reorientation task (module docstring)."""
 
   terminates_early = True  # a dropped cube ends the episode

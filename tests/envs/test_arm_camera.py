@@ -1,4 +1,4 @@
-"""The arm's ray-cast camera (envs/arm/camera.py) against closed-form geometry.
+"""The arm's ray-cast camera (envs/camera.py) against closed-form geometry.
 
 The 'top' camera sits at (0.5, 0, 1.3) looking straight down (camera x = world -y, camera y =
 world +x), so a pixel whose camera-frame ray is (x, y, -1) meets the table plane z = 0 at depth
@@ -12,7 +12,8 @@ import numpy as np
 import pytest
 
 import envs
-from envs.arm import camera, common
+from envs import camera
+from envs.arm import common
 
 S = 64
 

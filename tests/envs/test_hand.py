@@ -128,6 +128,37 @@ def test_reset_distribution(env, expert_rollout):
   assert np.all(np.abs(target[:, :2]) <= c.target_xy_range)
 
 
+def test_top_camera_sees_the_table_and_the_ball_where_geometry_puts_them(env, expert_rollout):
+  """The 'top' model camera (envs/camera.py; the hand model has no materials, which mjx.ray
+  needs a placeholder for) at (0, 0, 0.9) looking straight down: a pixel whose camera-frame ray
+  is (x, y, -1) meets the table z = 0 at depth 0.9 |(x, y, 1)| and world (0.9 y, -0.9 x), and
+  the ball's top (z = 2 r) over its centre, lit from straight above, in its unshaded colour."""
+  from envs import camera
+  S = 32
+  _, r = expert_rollout
+  ball = r["trajectory"]["obs"]["object_pos"][0, 0]                 # episode 0's reset
+  small = relocate.HandRelocateEnv(relocate.RelocateConfig(render_size=S))
+  state = jax.jit(small.reset_to_state)(jnp.asarray(r["trajectory"]["state"][0, 0]))
+  rgb, depth = map(np.asarray, jax.jit(lambda s: small.render_camera(s, "top"))(state))
+  assert rgb.shape == (S, S, 3) and rgb.dtype == np.uint8 and depth.shape == (S, S)
+  d = camera.pixel_directions(45.0, S).astype(np.float64)
+  x, y = d[..., 0] / -d[..., 2], d[..., 1] / -d[..., 2]
+  norm = np.sqrt(x * x + y * y + 1)
+  table = 0.9 * norm
+  assert np.all(depth <= table + 1e-3)                      # nothing seen through the table
+  on_table = np.abs(depth - table) < 1e-3
+  assert 0.5 < on_table.mean() < 0.99, on_table.mean()      # the hand and ball cover the rest
+  top = 0.9 - 2 * small.config.ball_radius
+  hit = np.hypot(top * y - ball[0], -top * x - ball[1])     # ray's offset from the ball's axis
+  i = np.unravel_index(np.argmin(hit), hit.shape)
+  assert hit[i] < 0.01, hit[i]
+  # a sphere's height falls as offset^2 / 2r off the apex
+  assert depth[i] == pytest.approx(top * norm[i], abs=hit[i] ** 2 / small.config.ball_radius + 1e-3)
+  want = np.floor(small.mj_model.geom_rgba[small.mj_model.geom("ball").id, :3] * 255)
+  np.testing.assert_allclose(rgb[i].astype(float), want, atol=8)
+  assert small.camera_names == ("front", "top")
+
+
 def test_expert_grips_lifts_and_relocates_the_ball(env, expert_rollout):
   _, r = expert_rollout
   assert np.mean(r["success"]) >= 7 / 8  # measured 64/64 on other seeds (envs/hand/expert.py)

@@ -1,6 +1,6 @@
-"""A pure-JAX camera for the arm scenes: one `mjx.ray` per pixel against the collision geometry.
+"""A pure-JAX camera for the MJX scenes (arm, hand): one `mjx.ray` per pixel against the geoms.
 
-The arm model is primitives only (planes, boxes, capsules, spheres), which `mjx.ray` intersects
+The models are primitives only (planes, boxes, capsules, spheres), which `mjx.ray` intersects
 in closed form, so an image is a vmap of rays over pixels and, under the env's vmap, over
 episodes: image observations come out of the same batched program as the physics, on the
 accelerator, with no renderer process. Colour is the geom's rgba, flat-shaded by the angle
@@ -39,6 +39,11 @@ class RayCamera:
     if cam < 0:
       names = [mj_model.camera(i).name for i in range(mj_model.ncam)]
       raise ValueError(f"the model has no camera {name!r}; cameras: {names}")
+    if int(model.mat_rgba.shape[0]) == 0:
+      # mjx.ray reads mat_rgba[geom_matid] for its transparency filter even where no geom has a
+      # material (geom_matid = -1 everywhere, so the value is never used): a model without
+      # materials (the hand's) would fail to trace. One placeholder row keeps the gather valid.
+      model = model.replace(mat_rgba=jnp.ones((1, 4), jnp.float32))
     self.cam, self.size, self.far, self.model = cam, int(size), float(far), model
     self.dirs = jnp.asarray(pixel_directions(float(mj_model.cam_fovy[cam]), self.size))
     rgb = np.asarray(mj_model.geom_rgba[:, :3], np.float32) * 255.0
