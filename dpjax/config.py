@@ -96,6 +96,9 @@ class TrainConfig:
   eval_every: int = 0               # evaluate in the env every N steps (0 = only at the end)
   eval_episodes: int = 50           # episodes per evaluation
   eval_steps: int = 0               # control steps per evaluation episode (0 = env default)
+  eval_videos: int = 0              # mp4s of the first N episodes of each evaluation, in
+                                    # WORKDIR/videos/step_S (needs PyAV: pip install
+                                    # 'dpjax[video]'; 0 = none)
   # --- profiling -----------------------------------------------------------------------------
   profile_steps: int = 0            # trace this many training steps into WORKDIR/profile
                                     # (XProf + Perfetto; summary: python -m dpjax.profiling
@@ -145,6 +148,9 @@ class TrainConfig:
       ok, what = _FLOAT_RANGES[name]
       if isinstance(v, bool) or not isinstance(v, (int, float)) or not ok(v):
         raise ValueError(f"{flag} must be {what}")
+    if self.eval_videos and not self.eval_env:
+      raise ValueError(f"--eval_videos={self.eval_videos} records videos of the in-loop "
+                       "evaluation: pass --eval_env too")
     return self
 
 
@@ -164,7 +170,8 @@ def check_chunking(n_obs: int, n_action: int, horizon: int) -> None:
 _INT_RANGES = (
     ("batch_size", 1), ("num_steps", 1), ("log_every", 1), ("ckpt_every", 1), ("keep_ckpts", 1),
     ("val_batches", 1), ("eval_episodes", 1), ("warmup_steps", 0), ("val_every", 0),
-    ("eval_every", 0), ("eval_steps", 0), ("max_train_episodes", 0), ("num_devices", 0),
+    ("eval_every", 0), ("eval_steps", 0), ("eval_videos", 0), ("max_train_episodes", 0),
+    ("num_devices", 0),
     ("profile_steps", 0), ("profile_start", 1),
 )
 _INF = float("inf")
@@ -188,7 +195,8 @@ _FLOAT_RANGES = {  # field: (test, what the message asks for); NaN fails every t
 RUNTIME_KEYS = frozenset({
     "workdir", "seeds", "lrs", "dataset", "dataset_keys", "pretrained_encoder", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
     "val_every",
-    "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "sampler",
+    "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "eval_videos",
+    "sampler",
     "profile_steps", "profile_start",
     "num_inference_steps", "eta", "timestep_spacing", "conv_impl", "dtype", "num_devices", "coordinator_address", "num_processes", "process_id",
 })

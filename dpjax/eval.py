@@ -18,6 +18,7 @@ import time
 from absl import app, flags
 
 FLAGS = flags.FLAGS
+VIDEO_SIZE = 256  # px, the default frame side of videos of evaluated episodes (--video_size)
 
 
 def define_flags():
@@ -40,7 +41,7 @@ def define_flags():
                        lower_bound=0)
   flags.DEFINE_integer("videos", 0, "episodes written as mp4 videos to OUT/videos, one frame "
                        "per control step (needs PyAV: pip install 'dpjax[video]')", lower_bound=0)
-  flags.DEFINE_integer("video_size", 256, "video frame width and height in px (even)",
+  flags.DEFINE_integer("video_size", VIDEO_SIZE, "video frame width and height in px (even)",
                        lower_bound=16)
   flags.DEFINE_string("video_camera", "", "a model camera to ray-cast the videos from (arm, "
                       "hand: 'front', 'top'); default: the env's top-down render()")
@@ -109,10 +110,13 @@ def _check_lowdim(env, policy, shapes):
 
 
 class Evaluator:
-  """A compiled batched evaluation of one policy in one env; `run(params)` -> summary dict."""
+  """A compiled batched evaluation of one policy in one env; `run(params)` -> summary dict.
+  With `videos=N` and `render_env` (from `video_env()`) it keeps the first N episodes' states,
+  and `run(params, video_dir=...)` writes their videos there (by render_env.render, or from
+  its model camera `video_camera`)."""
 
   def __init__(self, env, policy, n_episodes: int, n_steps: int | None = None, seed: int = 0,
-               keep_states: int = 0):
+               keep_states: int = 0, videos: int = 0, render_env=None, video_camera: str = ""):
     import jax
     from dpjax import rollout as rollout_lib, xla_cpu
     self.env = make_env(env, policy)
@@ -120,6 +124,11 @@ class Evaluator:
     self.n_episodes = int(n_episodes)
     self.n_steps = int(n_steps or self.env.episode_length)
     self.rng = jax.random.PRNGKey(seed)
+    self.videos = min(int(videos), self.n_episodes)
+    if self.videos and render_env is None:
+      raise ValueError("an Evaluator with videos needs the env that renders them (video_env())")
+    self.render_env, self.video_camera = render_env, video_camera
+    keep_states = max(int(keep_states), self.videos)
     self._fn = xla_cpu.jit(lambda params, rng: rollout_lib.rollout(
         self.env, policy, params, rng, self.n_episodes, self.n_steps,
         keep_states=min(int(keep_states), self.n_episodes)))
@@ -146,12 +155,26 @@ class Evaluator:
     elapsed = time.time() - t0
     return jax.device_get(result), elapsed
 
-  def run(self, params, seed: int | None = None) -> dict:
+  def run(self, params, seed: int | None = None, video_dir: str | None = None) -> dict:
+    """The summary of one evaluation; with `videos` and a `video_dir`, the videos too."""
     from dpjax import rollout as rollout_lib
     result, elapsed = self.run_full(params, seed)
+    if self.videos and video_dir:
+      self.write_videos(result, video_dir)
     summary = rollout_lib.summarize(result)
     summary["seconds"] = elapsed
     return summary
+
+  def write_videos(self, result, video_dir: str) -> list[str]:
+    """The videos of an evaluation's first `videos` episodes (`result`: run_full's) in
+    `video_dir`, replacing those of an earlier evaluation there."""
+    n = self.videos
+    return write_videos(self.render_env, result["kept_states"][:, :n], result["kept_final"][:n],
+                        result["length"][:n], video_dir, fps=1.0 / self.env.control_dt,
+                        camera=self.video_camera)
+
+
+_RENDERERS: dict = {}
 
 
 def render_states(env, vecs, chunk: int = 32, camera: str = ""):
@@ -166,11 +189,14 @@ def render_states(env, vecs, chunk: int = 32, camera: str = ""):
   n = vecs.shape[0]
   chunk = min(chunk, n)
   padded = np.concatenate([vecs, np.repeat(vecs[-1:], (-n) % chunk, 0)])
-  if camera:
-    frame = lambda v: env.render_camera(env.reset_to_state(v), camera)[0]
-  else:
-    frame = lambda v: env.render(env.reset_to_state(v))
-  render = jax.jit(jax.vmap(frame))
+  key = (id(env), camera)
+  if key not in _RENDERERS:  # one jitted renderer per env and camera: each in-loop evaluation's
+    if camera:               # videos reuse the compiled program
+      frame = lambda v: env.render_camera(env.reset_to_state(v), camera)[0]
+    else:
+      frame = lambda v: env.render(env.reset_to_state(v))
+    _RENDERERS[key] = (env, jax.jit(jax.vmap(frame)))   # the env kept alive: its id stays its own
+  render = _RENDERERS[key][1]
   return np.concatenate([np.asarray(render(jnp.asarray(padded[i:i + chunk])))
                          for i in range(0, len(padded), chunk)])[:n]
 
@@ -269,17 +295,17 @@ def _main():
   # The strip and the videos show the first evaluated episodes: the evaluation keeps their state
   # vectors, so no second rollout program is compiled for them.
   strip = FLAGS.strip_episodes if hasattr(env, "render") and hasattr(env, "state_vector") else 0
-  n_videos = min(FLAGS.videos, FLAGS.episodes)
-  if FLAGS.video_camera and not n_videos:
+  if FLAGS.video_camera and not FLAGS.videos:
     raise ValueError(f"--video_camera={FLAGS.video_camera} picks the camera of --videos: pass "
                      "--videos=N too")
-  if n_videos:  # checked before the evaluation runs, so a missing extra or renderer costs nothing
+  render_env = None
+  if FLAGS.videos:  # checked before the evaluation runs, so a missing extra or renderer costs nothing
     media.require_av("--videos")
-    vid_env = video_env(env_name, FLAGS.video_size, FLAGS.video_camera)
-  ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed,
-                 keep_states=max(strip, n_videos))
+    render_env = video_env(env_name, FLAGS.video_size, FLAGS.video_camera)
+  ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed, keep_states=strip,
+                 videos=FLAGS.videos, render_env=render_env, video_camera=FLAGS.video_camera)
   result, elapsed = ev.run_full(params)
-  kept, kept_final = result.pop("kept_states", None), result.pop("kept_final", None)
+  kept = dict(states=result.pop("kept_states", None), final=result.pop("kept_final", None))
   from dpjax import latency, rollout as rollout_lib
   summary = rollout_lib.summarize(result)
   summary.update(latency.chunk_latency(policy, params, FLAGS.latency_iters))
@@ -297,17 +323,16 @@ def _main():
   with open(os.path.join(out, "eval.json"), "w") as f:
     json.dump({"summary": summary, "episodes": per_episode}, f)
   if strip:
-    img = rollout_strip(env, kept[:, :strip], result["length"][:strip])
+    img = rollout_strip(env, kept["states"][:, :strip], result["length"][:strip])
     media.write_png(os.path.join(out, "rollouts.png"), img)
   print(format_table([summary]))
   for k in ("mode_shares", "mode_shares_p2"):
     if k in summary:
       print(f"{k}: " + ", ".join(f"{n} {v:.3f}" for n, v in summary[k].items()))
   print(f"wrote {out}/eval.json")
-  if n_videos:
-    paths = write_videos(vid_env, kept[:, :n_videos], kept_final[:n_videos],
-                         result["length"][:n_videos], os.path.join(out, "videos"),
-                         fps=1.0 / env.control_dt, camera=FLAGS.video_camera)
+  if ev.videos:
+    paths = ev.write_videos(dict(result, kept_states=kept["states"], kept_final=kept["final"]),
+                            os.path.join(out, "videos"))
     print(f"wrote {len(paths)} videos to {os.path.dirname(paths[0])}")
 
 

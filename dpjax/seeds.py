@@ -128,7 +128,7 @@ def _train_seeds(cfg, log, stop_at):
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
   from dpjax.train import (TrainingError, _MetricsWriter, _StopRequest, at_eval_step,
-                           best_metric, check_resumed_data, eval_record, eval_seed,
+                           best_metric, check_resumed_data, eval_record, eval_seed, eval_videos,
                            load_training_data, make_evaluator, make_profiler,
                            stopped_message)
 
@@ -248,9 +248,9 @@ def _train_seeds(cfg, log, stop_at):
         by_normalizer[key] = make_evaluator(r, policy_lib.make_policy(r, n, obs_dim, action_dim))
       evaluators[i] = by_normalizer[key]
 
-  def evaluate(state) -> list[dict]:
+  def evaluate(state, step) -> list[dict]:
     return [eval_record(ev.run(jax.tree.map(lambda x: x[i], state.ema_params),
-                               seed=eval_seed(r.seed)))
+                               seed=eval_seed(r.seed), video_dir=eval_videos(r, step)))
             for i, (ev, r) in enumerate(zip(evaluators, runs))]
 
   # ============================================================================ loop
@@ -296,7 +296,7 @@ def _train_seeds(cfg, log, stop_at):
         for f, v in zip(finals, validate(state)):
           f.update(v)
       if at_eval:
-        for f, e in zip(finals, evaluate(state)):
+        for f, e in zip(finals, evaluate(state, done)):
           f.update(e)
       for w, f in zip(writers, finals):
         w.write(dict(f, steps_per_s=rate))

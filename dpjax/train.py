@@ -266,7 +266,8 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
   def run_eval(state, step):
     if evaluator is None:
       return {}
-    return eval_record(evaluator.run(state.ema_params))
+    return eval_record(evaluator.run(state.ema_params,
+                                     video_dir=eval_videos(cfg, step) if is_main else None))
 
   # ============================================================================ loop
   if is_main:  # only now: a run refused while being set up leaves no files behind
@@ -549,13 +550,25 @@ class _MetricsWriter:
 
 
 def make_evaluator(cfg: config_lib.TrainConfig, policy):
-  """The in-loop evaluation of a run (--eval_env, at --eval_every and at the end), or None."""
+  """The in-loop evaluation of a run (--eval_env, at --eval_every and at the end), or None.
+  With --eval_videos it keeps the states of its first episodes for their videos (eval_videos);
+  PyAV and the env's renderer are checked here, before training starts."""
   if not cfg.eval_env:
     return None
-  from dpjax import eval as eval_lib
+  from dpjax import eval as eval_lib, media
+  render_env = None
+  if cfg.eval_videos:
+    media.require_av("--eval_videos")
+    render_env = eval_lib.video_env(cfg.eval_env, eval_lib.VIDEO_SIZE)
   return eval_lib.Evaluator(eval_lib.make_env(cfg.eval_env, policy), policy,
                             n_episodes=cfg.eval_episodes, n_steps=cfg.eval_steps or None,
-                            seed=eval_seed(cfg.seed))
+                            seed=eval_seed(cfg.seed), videos=cfg.eval_videos,
+                            render_env=render_env)
+
+
+def eval_videos(cfg: config_lib.TrainConfig, step: int) -> str | None:
+  """Where the in-loop evaluation at `step` writes its videos (--eval_videos), else None."""
+  return os.path.join(cfg.workdir, "videos", f"step_{step}") if cfg.eval_videos else None
 
 
 def make_profiler(cfg: config_lib.TrainConfig, start: int, log=print, enabled: bool = True):

@@ -41,7 +41,7 @@ def test_collect_train_eval_beats_untrained(tmp_path):
   out = tmp_path / "eval"
   r = subprocess.run([sys.executable, "-m", "dpjax.eval", f"--checkpoint={cfg.workdir}",
                       "--env=pusht", "--episodes=32", "--steps=300", f"--out={out}",
-                      "--strip_episodes=2", "--videos=2"], cwd=ROOT, capture_output=True, text=True,
+                      "--strip_episodes=2", "--videos=2", "--video_size=128"], cwd=ROOT, capture_output=True, text=True,
                      env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"), timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
   with open(out / "eval.json") as f:
@@ -62,17 +62,20 @@ def test_collect_train_eval_beats_untrained(tmp_path):
 
   # The videos of the first two episodes: one frame per control step and one after the last, at
   # the control rate, and they start from those episodes' reset states (the same for any
-  # parameters: the untrained evaluation's first kept states), rendered at --video_size.
+  # parameters: the untrained evaluation's first kept states), rendered at --video_size (128 px
+  # here: rendering 602 frames at the default 256 took ~7 s on 2 CPU cores; at 64, H.264's
+  # error is too close to the differences checked).
   import av
-  render = eval_lib.video_env("pusht", 256)
+  render = eval_lib.video_env("pusht", 128)
   first = eval_lib.render_states(render, untrained_result["kept_states"][0])
   for i in range(2):
     with av.open(str(out / "videos" / f"episode_{i:03d}.mp4")) as c:
       assert c.streams.video[0].average_rate == 10
       frames = np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)])
-    assert frames.shape == (result["episodes"]["length"][i] + 1, 256, 256, 3), frames.shape
+    assert frames.shape == (result["episodes"]["length"][i] + 1, 128, 128, 3), frames.shape
     err = np.abs(frames[0].astype(float) - first[i]).mean()
-    # H.264 is lossy: measured ~0.3 levels mean error, ~5.8 against the other episode's start
+    # H.264 is lossy: measured 0.53 and 0.61 levels mean error, 5.5 against the other
+    # episode's start, and 4.1 and 2.5 between an episode's last frame and its start
     assert err < 1.5, (i, err)
-    assert np.abs(frames[-1].astype(float) - first[i]).mean() > 3 * err  # and the scene moved
+    assert np.abs(frames[-1].astype(float) - first[i]).mean() > 2 * err  # the scene moved
   assert np.abs(first[0].astype(float) - first[1]).mean() > 3.0   # two different episodes

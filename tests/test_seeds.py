@@ -109,13 +109,13 @@ def test_bad_learning_rates_rejected(tmp_path, random_dataset):
 
 def test_vmapped_runs_evaluate_in_the_loop_as_single_runs(tmp_path):
   """--eval_env under --seeds: each run is evaluated on its own episodes at the single run's
-  steps, with the single run's results, and best/ is kept by its score."""
+  steps, with the single run's results and videos, and best/ is kept by its score."""
   import pytest
   from conftest import write_random
   from dpjax import seeds as seeds_lib, train
   data = write_random(tmp_path / "data", obs_dim=5, act_dim=2)  # Push-T's 'state' is 5-d
   base = tiny_config(dataset=data, num_steps=2, ckpt_every=2, log_every=1, eval_env="pusht",
-                     eval_every=1, eval_episodes=2, eval_steps=4)
+                     eval_every=1, eval_episodes=2, eval_steps=4, eval_videos=1)
   train.train(base.replace(seed=1, workdir=str(tmp_path / "single")), log=_quiet)
   cfg = base.replace(workdir=str(tmp_path / "batched"), seeds=(0, 1))
   lines = []
@@ -141,6 +141,20 @@ def test_vmapped_runs_evaluate_in_the_loop_as_single_runs(tmp_path):
   _, meta = _leaves(seeds_lib.seed_workdir(cfg.workdir, 1))
   assert meta["step"] == single_meta["step"]
   assert meta["metrics"]["eval_mean_score"] == pytest.approx(single_meta["metrics"]["eval_mean_score"])
+  # --eval_videos=1: each evaluation's first episode in WORKDIR/videos/step_S, 4 steps + the
+  # state after the last; the vmapped run's are its single run's (the same states to rounding).
+  import av
+
+  def frames(workdir, step):
+    with av.open(os.path.join(workdir, "videos", f"step_{step}", "episode_000.mp4")) as c:
+      return np.stack([f.to_ndarray(format="rgb24") for f in c.decode(video=0)]).astype(float)
+
+  for k in (1, 2):
+    a, b = frames(str(tmp_path / "single"), k), frames(seeds_lib.seed_workdir(cfg.workdir, 1), k)
+    assert a.shape == b.shape == (5, 256, 256, 3)
+    assert np.abs(a - b).mean() < 0.5
+    other = frames(seeds_lib.seed_workdir(cfg.workdir, 0), k)   # seed 0: other reset states
+    assert np.abs(a - other).mean() > 3.0
 
 
 def test_single_and_vmapped_runs_do_not_share_a_workdir(tmp_path):

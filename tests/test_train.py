@@ -251,6 +251,20 @@ def test_config_check_names_the_bad_flag(field, value):
     TrainConfig().replace(**{field: value}).check()
 
 
+def test_eval_videos_need_an_eval_env_and_pyav(tmp_path, random_dataset, monkeypatch):
+  """Both refused while the run is set up, before any of its files is written (the first before
+  any data is read)."""
+  from dpjax import train
+  cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, eval_videos=2)
+  with pytest.raises(ValueError, match="--eval_videos=2 records videos of the in-loop "
+                                       "evaluation: pass --eval_env too"):
+    train.train(cfg, log=_quiet)
+  monkeypatch.setitem(sys.modules, "av", None)   # as if PyAV were not installed
+  with pytest.raises(ImportError, match=r"--eval_videos needs PyAV: pip install 'dpjax\[video\]'"):
+    train.train(cfg.replace(eval_env="pusht"), log=_quiet)
+  assert not os.path.exists(tmp_path / "run" / "config.json")
+
+
 def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
   from dpjax import train
   cfg = tiny_config(workdir=str(tmp_path / "run"), dataset=random_dataset, num_steps=3)
