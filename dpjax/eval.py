@@ -6,8 +6,9 @@ Physics, observation history, policy (DDIM or DDPM, receding horizon) and metric
 `lax.scan` (dpjax.rollout); the host sees only the final per-episode metrics. Writes
 `eval.json` (summary + per-episode results + timings), `rollouts.png` (an image strip of a few
 episodes) and, with --videos=N, `videos/episode_000.mp4`... (the first N episodes, one frame per
-control step, rendered from the states the evaluation kept) to --out (default: CHECKPOINT/eval). The summary's `latency_ms` is the median wall time
-of one action chunk at batch 1 after compilation (dpjax.latency): the per-replan cost on a robot.
+control step, rendered from the states the evaluation kept) to --out (default: CHECKPOINT/eval).
+The summary's `latency_ms` is the median wall time of one action chunk at batch 1 after
+compilation (dpjax.latency): the per-replan cost on a robot.
 """
 from __future__ import annotations
 
@@ -195,6 +196,8 @@ def render_states(env, vecs, chunk: int = 32, camera: str = ""):
       frame = lambda v: env.render_camera(env.reset_to_state(v), camera)[0]
     else:
       frame = lambda v: env.render(env.reset_to_state(v))
+    if len(_RENDERERS) >= 8:  # a few at a time: a process that builds many envs keeps none alive
+      _RENDERERS.pop(next(iter(_RENDERERS)))
     _RENDERERS[key] = (env, jax.jit(jax.vmap(frame)))   # the env kept alive: its id stays its own
   render = _RENDERERS[key][1]
   return np.concatenate([np.asarray(render(jnp.asarray(padded[i:i + chunk])))
@@ -214,21 +217,24 @@ def rollout_strip(env, states, lengths, n_frames: int = 8):
   return media.tile(imgs.reshape((n_episodes, n_frames) + imgs.shape[1:]))
 
 
-def video_env(name: str, size: int, camera: str = ""):
+def video_env(name: str, size: int, camera: str = "", flag: str = "--videos"):
   """Env `name` rendering at `size` px (from model camera `camera`, if given), for videos of
   evaluated episodes (its state vectors are those of any other config of the env), or an error
-  saying why it cannot render them."""
+  saying why they cannot be written (`flag` asked for them): no PyAV, no renderer, no such
+  camera, an odd size. Called before any evaluation runs, so a refusal costs nothing."""
   import dataclasses
   import envs
+  from dpjax import media
+  media.require_av(flag)
   if size % 2:
     raise ValueError(f"--video_size={size}: must be even (H.264 in yuv420p)")
   fields = {f.name for f in dataclasses.fields(envs.default_config(name))}
   if "render_size" not in fields:
-    raise ValueError(f"--videos: env {name!r} has no renderer (no render_size in its config)")
+    raise ValueError(f"{flag}: env {name!r} has no renderer (no render_size in its config)")
   env = envs.make(name, render_size=size)
   missing = [m for m in ("render", "state_vector", "reset_to_state") if not hasattr(env, m)]
   if missing:
-    raise ValueError(f"--videos: env {name!r} cannot render its evaluated states (no {missing})")
+    raise ValueError(f"{flag}: env {name!r} cannot render its evaluated states (no {missing})")
   if camera:
     names = getattr(env, "camera_names", ())
     if camera not in names:
@@ -298,14 +304,10 @@ def _main():
   if FLAGS.video_camera and not FLAGS.videos:
     raise ValueError(f"--video_camera={FLAGS.video_camera} picks the camera of --videos: pass "
                      "--videos=N too")
-  render_env = None
-  if FLAGS.videos:  # checked before the evaluation runs, so a missing extra or renderer costs nothing
-    media.require_av("--videos")
-    render_env = video_env(env_name, FLAGS.video_size, FLAGS.video_camera)
+  render_env = video_env(env_name, FLAGS.video_size, FLAGS.video_camera) if FLAGS.videos else None
   ev = Evaluator(env, policy, FLAGS.episodes, FLAGS.steps or None, FLAGS.seed, keep_states=strip,
                  videos=FLAGS.videos, render_env=render_env, video_camera=FLAGS.video_camera)
   result, elapsed = ev.run_full(params)
-  kept = dict(states=result.pop("kept_states", None), final=result.pop("kept_final", None))
   from dpjax import latency, rollout as rollout_lib
   summary = rollout_lib.summarize(result)
   summary.update(latency.chunk_latency(policy, params, FLAGS.latency_iters))
@@ -315,7 +317,8 @@ def _main():
                  timestep_spacing=getattr(policy, "timestep_spacing", None),
                  n_action=policy.chunk.n_action, compile_s=ev.compile_s, run_s=elapsed,
                  device=str(jax.devices()[0].device_kind), seed=FLAGS.seed)
-  per_episode = {k: np.asarray(v).tolist() for k, v in result.items() if k != "trajectory"}
+  per_episode = {k: np.asarray(v).tolist() for k, v in result.items()
+                 if k not in ("trajectory", "kept_states", "kept_final")}
   if hasattr(env, "rollout_modes"):  # which solution each rollout took (multimodal tasks)
     modes = env.rollout_modes(result)
     per_episode["mode"] = modes.pop("mode")
@@ -323,7 +326,7 @@ def _main():
   with open(os.path.join(out, "eval.json"), "w") as f:
     json.dump({"summary": summary, "episodes": per_episode}, f)
   if strip:
-    img = rollout_strip(env, kept["states"][:, :strip], result["length"][:strip])
+    img = rollout_strip(env, result["kept_states"][:, :strip], result["length"][:strip])
     media.write_png(os.path.join(out, "rollouts.png"), img)
   print(format_table([summary]))
   for k in ("mode_shares", "mode_shares_p2"):
@@ -331,8 +334,7 @@ def _main():
       print(f"{k}: " + ", ".join(f"{n} {v:.3f}" for n, v in summary[k].items()))
   print(f"wrote {out}/eval.json")
   if ev.videos:
-    paths = ev.write_videos(dict(result, kept_states=kept["states"], kept_final=kept["final"]),
-                            os.path.join(out, "videos"))
+    paths = ev.write_videos(result, os.path.join(out, "videos"))
     print(f"wrote {len(paths)} videos to {os.path.dirname(paths[0])}")
 
 

@@ -555,11 +555,9 @@ def make_evaluator(cfg: config_lib.TrainConfig, policy):
   PyAV and the env's renderer are checked here, before training starts."""
   if not cfg.eval_env:
     return None
-  from dpjax import eval as eval_lib, media
-  render_env = None
-  if cfg.eval_videos:
-    media.require_av("--eval_videos")
-    render_env = eval_lib.video_env(cfg.eval_env, eval_lib.VIDEO_SIZE)
+  from dpjax import eval as eval_lib
+  render_env = eval_lib.video_env(cfg.eval_env, eval_lib.VIDEO_SIZE, flag="--eval_videos") \
+      if cfg.eval_videos else None
   return eval_lib.Evaluator(eval_lib.make_env(cfg.eval_env, policy), policy,
                             n_episodes=cfg.eval_episodes, n_steps=cfg.eval_steps or None,
                             seed=eval_seed(cfg.seed), videos=cfg.eval_videos,
