@@ -16,9 +16,11 @@ from absl import flags
 class TrainConfig:
   # --- run -----------------------------------------------------------------------------------
   workdir: str = ""                 # run directory: checkpoints, metrics.jsonl, config.json
-  dataset: str = ""                 # dpjax.collect output, a LeRobot dataset or a zarr buffer
-  dataset_keys: str = ""            # rename a LeRobot/zarr dataset's keys: SRC=DPJAX_KEY,...
-                                    # (e.g. observation.environment_state=obs/keypoints)
+  dataset: str = ""                 # dpjax.collect output, a LeRobot dataset, a zarr buffer or
+                                    # a robomimic .hdf5 file
+  dataset_keys: str = ""            # rename a LeRobot/zarr/robomimic dataset's keys:
+                                    # SRC=DPJAX_KEY,... (observation.environment_state=obs/keypoints)
+  dataset_filter: str = ""          # robomimic filter key: train on the demos of mask/<name>
   seed: int = 0                     # fixes init, data order, noise, evaluation episodes
   seeds: tuple[int, ...] = ()       # train these seeds as one vmapped program into
                                     # WORKDIR/seed_<s> (dpjax/seeds.py); () = just --seed
@@ -193,7 +195,7 @@ _FLOAT_RANGES = {  # field: (test, what the message asks for); NaN fails every t
 
 # Flags that a run may change without invalidating a checkpoint (they do not shape the state).
 RUNTIME_KEYS = frozenset({
-    "workdir", "seeds", "lrs", "dataset", "dataset_keys", "pretrained_encoder", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
+    "workdir", "seeds", "lrs", "dataset", "dataset_keys", "dataset_filter", "pretrained_encoder", "num_steps", "log_every", "ckpt_every", "keep_ckpts", "time_limit",
     "val_every",
     "val_batches", "eval_env", "eval_every", "eval_episodes", "eval_steps", "eval_videos",
     "sampler",

@@ -393,7 +393,8 @@ def load_training_data(cfg: config_lib.TrainConfig, log=print) -> TrainingData:
   import numpy as np
   from dpjax import data as data_lib
   from dpjax import policy as policy_lib
-  store = data_lib.open_dataset(cfg.dataset, key_map=cfg.dataset_keys or None)
+  store = data_lib.open_dataset(cfg.dataset, key_map=cfg.dataset_keys or None,
+                                 filter_key=cfg.dataset_filter or None)
   policy_lib.make_encoder(cfg)  # a bad image config fails before any rendering
   obs_all = np.concatenate([_key(store, f"obs/{k}").astype(np.float32)
                             for k in policy_lib.lowdim_keys(cfg.obs_keys)], -1)

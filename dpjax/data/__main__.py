@@ -2,11 +2,13 @@
 
   python -m dpjax.data inspect DATASET [--plots=DIR] [--json=FILE] [--ref=DATASET]
   python -m dpjax.data filter DATASET --out=DIR [--max_jerk_percentile=90] [--drop_outliers]
-  python -m dpjax.data convert SRC DST --to=lerobot|zarr|dpjax [--keys=SRC=DST,...]
+  python -m dpjax.data convert SRC DST --to=lerobot|zarr|robomimic|dpjax [--keys=SRC=DST,...]
 
-DATASET may be a dpjax episode store, a LeRobot dataset (v3.0 or v2.1) or a diffusion_policy
-zarr replay buffer; ``--keys`` renames the source's keys (LeRobot features or zarr arrays) to
-dpjax keys, e.g. ``--keys=observation.environment_state=obs/keypoints,action=action``.
+DATASET may be a dpjax episode store, a LeRobot dataset (v3.0 or v2.1), a diffusion_policy
+zarr replay buffer or a robomimic HDF5 file; ``--keys`` renames the source's keys (LeRobot
+features, zarr arrays, robomimic datasets) to dpjax keys, e.g.
+``--keys=observation.environment_state=obs/keypoints,action=action``; ``--filter_key`` reads a
+robomimic subset (``mask/<name>``, e.g. ``--filter_key=better``).
 Nothing is ever written over an existing dataset unless ``--overwrite`` is given.
 """
 
@@ -21,6 +23,7 @@ COMMANDS = ("inspect", "filter", "convert")
 
 if __name__ == "__main__":
   flags.DEFINE_string("keys", "", "rename/select source keys: SRC=DPJAX_KEY,...")
+  flags.DEFINE_string("filter_key", "", "robomimic HDF5: read the demos of mask/<filter_key>")
   flags.DEFINE_string("action_key", "action", "the action key (inspect, filter)")
   flags.DEFINE_string("ref", "", "inspect: take normalisation limits from this dataset instead")
   flags.DEFINE_string("plots", "", "inspect: write PNG plots into this directory")
@@ -31,7 +34,8 @@ if __name__ == "__main__":
   flags.DEFINE_bool("drop_outliers", False, "filter: also drop outlier episodes")
   flags.DEFINE_bool("drop_inconsistent", False, "filter: also drop unit/frame mix-ups")
   flags.DEFINE_string("out", "", "filter: output dataset directory")
-  flags.DEFINE_enum("to", "dpjax", ["dpjax", "lerobot", "zarr"], "convert: output format")
+  flags.DEFINE_enum("to", "dpjax", ["dpjax", "lerobot", "zarr", "robomimic"],
+                    "convert: output format")
   flags.DEFINE_float("fps", 0.0, "convert to lerobot: frame rate (default: the dataset's)")
   flags.DEFINE_string("task", "", "convert to lerobot: the task string of every episode")
   flags.DEFINE_string("robot_type", "unknown", "convert to lerobot: robot_type in info.json")
@@ -73,7 +77,8 @@ def _check_report_paths(datasets: list[str]):
 def _inspect(dataset: str):
   from dpjax.data import formats, quality
   _check_report_paths([dataset] + ([FLAGS.ref] if FLAGS.ref else []))
-  store = formats.open_dataset(dataset, key_map=FLAGS.keys or None)
+  store = formats.open_dataset(dataset, key_map=FLAGS.keys or None,
+                                 filter_key=FLAGS.filter_key or None)
   ref = formats.open_dataset(FLAGS.ref) if FLAGS.ref else None
   report = quality.inspect(store, action_key=FLAGS.action_key, ref_store=ref,
                            max_jerk_percentile=FLAGS.max_jerk_percentile,
@@ -94,7 +99,8 @@ def _filter(dataset: str):
     _usage("filter needs --out=DIR")
   if os.path.exists(FLAGS.out) and not FLAGS.overwrite:
     raise FileExistsError(f"{FLAGS.out} exists; pass --overwrite to replace it")
-  store = formats.open_dataset(dataset, key_map=FLAGS.keys or None)
+  store = formats.open_dataset(dataset, key_map=FLAGS.keys or None,
+                                 filter_key=FLAGS.filter_key or None)
   kept, summary = quality.filter_episodes(store, max_jerk_percentile=FLAGS.max_jerk_percentile,
                                           drop_outliers=FLAGS.drop_outliers,
                                           drop_inconsistent=FLAGS.drop_inconsistent)
@@ -105,7 +111,8 @@ def _filter(dataset: str):
 
 def _convert(src: str, dst: str):
   from dpjax.data import formats
-  store = formats.open_dataset(src, key_map=FLAGS.keys or None)
+  store = formats.open_dataset(src, key_map=FLAGS.keys or None,
+                               filter_key=FLAGS.filter_key or None)
   kw = {}
   if FLAGS.to == "lerobot":
     kw = dict(fps=FLAGS.fps or None, task=FLAGS.task, robot_type=FLAGS.robot_type)

@@ -13,6 +13,7 @@ from conftest import ROOT, tiny_config
 
 pytest.importorskip("pyarrow")
 pytest.importorskip("zarr")
+pytest.importorskip("h5py")
 
 
 def _quiet(*a, **k):
@@ -49,7 +50,7 @@ def test_detect_format_and_key_maps(tmp_path, pusht_demos):
       parse_key_map(bad)
 
 
-def test_training_from_lerobot_and_zarr_exports_reproduces_native(tmp_path, pusht_demos):
+def test_training_from_lerobot_zarr_and_robomimic_exports_reproduces_native(tmp_path, pusht_demos):
   """Same seed, same numbers: the formats carry the data bit for bit, so training cannot tell."""
   import jax
   from dpjax import policy as policy_lib, train
@@ -61,17 +62,21 @@ def test_training_from_lerobot_and_zarr_exports_reproduces_native(tmp_path, push
   assert {"observation.keypoints", "action"} <= set(info["features"])
   from dpjax.data import open_dataset, save_dataset
   save_dataset(open_dataset(pusht_demos), tmp_path / "buffer.zarr", fmt="zarr")
+  # robomimic HDF5 through the CLI (one demo_<i> group per episode)
+  r = _cli("convert", pusht_demos, str(tmp_path / "demos.hdf5"), "--to=robomimic")
+  assert r.returncode == 0, r.stderr
 
   results = {}
   for name, path in [("native", pusht_demos), ("lerobot", str(tmp_path / "lerobot")),
-                     ("zarr", str(tmp_path / "buffer.zarr"))]:
+                     ("zarr", str(tmp_path / "buffer.zarr")),
+                     ("robomimic", str(tmp_path / "demos.hdf5"))]:
     cfg = tiny_config(workdir=str(tmp_path / f"run_{name}"), dataset=path, obs_keys=("keypoints",),
                       num_steps=4, ckpt_every=4, log_every=4, val_ratio=0.25)
     results[name] = train.train(cfg, log=_quiet)
     _, params, meta = policy_lib.load(cfg.workdir)
     results[name] = (jax.tree.leaves(jax.device_get(params)), meta["normalizer"])
   native_params, native_norm = results["native"]
-  for name in ("lerobot", "zarr"):
+  for name in ("lerobot", "zarr", "robomimic"):
     params, norm = results[name]
     assert norm == native_norm, name
     for a, b in zip(native_params, params):
