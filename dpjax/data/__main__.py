@@ -2,13 +2,16 @@
 
   python -m dpjax.data inspect DATASET [--plots=DIR] [--json=FILE] [--ref=DATASET]
   python -m dpjax.data filter DATASET --out=DIR [--max_jerk_percentile=90] [--drop_outliers]
-  python -m dpjax.data convert SRC DST --to=lerobot|zarr|robomimic|dpjax [--keys=SRC=DST,...]
+  python -m dpjax.data convert SRC DST --to=FORMAT [--keys=SRC=DST,...] [--action_rotation_6d=3]
+
+FORMAT is dpjax, lerobot, zarr or robomimic.
 
 DATASET may be a dpjax episode store, a LeRobot dataset (v3.0 or v2.1), a diffusion_policy
 zarr replay buffer or a robomimic HDF5 file; ``--keys`` renames the source's keys (LeRobot
 features, zarr arrays, robomimic datasets) to dpjax keys, e.g.
 ``--keys=observation.environment_state=obs/keypoints,action=action``; ``--filter_key`` reads a
-robomimic subset (``mask/<name>``, e.g. ``--filter_key=better``).
+robomimic subset (``mask/<name>``, e.g. ``--filter_key=better``); ``--action_rotation_6d``
+turns axis-angle rotations in the actions into 6-D ones (dpjax/data/rotation.py).
 Nothing is ever written over an existing dataset unless ``--overwrite`` is given.
 """
 
@@ -39,6 +42,8 @@ if __name__ == "__main__":
   flags.DEFINE_float("fps", 0.0, "convert to lerobot: frame rate (default: the dataset's)")
   flags.DEFINE_string("task", "", "convert to lerobot: the task string of every episode")
   flags.DEFINE_string("robot_type", "unknown", "convert to lerobot: robot_type in info.json")
+  flags.DEFINE_list("action_rotation_6d", [], "convert: replace the axis-angle triples of the "
+                    "action starting at these dims with 6-D rotations (robomimic abs actions: 3)")
   flags.DEFINE_bool("overwrite", False, "replace an existing output dataset (or inspect's --json)")
 
 FLAGS = flags.FLAGS
@@ -111,8 +116,18 @@ def _filter(dataset: str):
 
 def _convert(src: str, dst: str):
   from dpjax.data import formats
+  starts = []
+  for s in FLAGS.action_rotation_6d:
+    try:
+      starts.append(int(s))
+    except ValueError:
+      raise ValueError(f"--action_rotation_6d={','.join(FLAGS.action_rotation_6d)}: {s!r} is not "
+                       f"an action dimension") from None
   store = formats.open_dataset(src, key_map=FLAGS.keys or None,
                                filter_key=FLAGS.filter_key or None)
+  if starts:
+    from dpjax.data import rotation
+    store = rotation.convert_store(store, starts, FLAGS.action_key)
   kw = {}
   if FLAGS.to == "lerobot":
     kw = dict(fps=FLAGS.fps or None, task=FLAGS.task, robot_type=FLAGS.robot_type)

@@ -124,12 +124,15 @@ def _datasets(h5py, group, prefix: str = "") -> dict[str, Any]:
     return out
 
 
-def _filter_keys(f) -> dict[str, list[str]]:
-    if "mask" not in f:
+def _filter_keys(h5py, f) -> dict[str, list[str]]:
+    """mask/<name> -> the demo names it lists (robomimic stores them as byte strings)."""
+    if "mask" not in f or not isinstance(f["mask"], h5py.Group):
         return {}
     out = {}
     for name, ds in f["mask"].items():
-        out[name] = [n.decode() if isinstance(n, bytes) else str(n) for n in np.asarray(ds[()]).ravel()]
+        if isinstance(ds, h5py.Dataset):
+            out[name] = [n.decode() if isinstance(n, bytes) else str(n)
+                         for n in np.asarray(ds[()]).ravel()]
     return out
 
 
@@ -162,7 +165,7 @@ def load_robomimic(path: str | os.PathLike, key_map: Mapping[str, str] | None = 
                                f"{sorted(f.keys())}")
         data_group = f["data"]
         names = _demo_names(data_group, path)
-        masks = _filter_keys(f)
+        masks = _filter_keys(h5py, f)
         if filter_key:
             if filter_key not in masks:
                 raise DatasetError(f"{path}: no filter key {filter_key!r} (mask/{filter_key}); the "

@@ -222,3 +222,15 @@ def test_cli_converts_a_subset_and_refuses_a_missing_filter_key(tmp_path):
   r = cli("convert", path, str(tmp_path / "nope"), "--filter_key=better")
   assert r.returncode == 1 and not (tmp_path / "nope").exists()
   assert r.stderr.strip().splitlines()[-1].startswith("error: ") and "'better'" in r.stderr
+  # diffusion_policy's abs-action representation: the axis-angle at dims 3:6 as 6-D, written back
+  # as robomimic HDF5 (its 7-D actions become 10-D; from_6d gives them back)
+  r = cli("convert", path, str(tmp_path / "abs6d.hdf5"), "--to=robomimic", "--action_rotation_6d=3")
+  assert r.returncode == 0, r.stderr
+  from dpjax.data import rotation
+  six = open_dataset(tmp_path / "abs6d.hdf5")
+  assert six.data["action"].shape == (15, 10) and six.meta["action_rotation_6d"] == [3]
+  np.testing.assert_allclose(rotation.from_6d(six.data["action"], [3]),
+                             _concat("actions", [0, 2, 10]), atol=1e-5)
+  r = cli("convert", path, str(tmp_path / "bad6d"), "--action_rotation_6d=three")
+  assert r.returncode == 1 and not (tmp_path / "bad6d").exists()
+  assert "'three' is not an action dimension" in r.stderr.strip().splitlines()[-1]
