@@ -110,6 +110,26 @@ def _check_lowdim(env, policy, shapes):
                      f"{type(env).__name__} takes {env.action_size}-D ones")
 
 
+def on_one_device(params):
+  """`params` on one device as SingleDeviceSharding arrays (the device of their first leaf).
+
+  The same parameters come to an evaluation placed three ways: restored by dpjax.policy.load
+  (one device), from a train state (replicated over the data mesh) and sliced out of a vmapped
+  set (uncommitted). Each placement lowers the identical rollout to a program with other
+  sharding annotations, so another compile and another compilation-cache key (the test suite's
+  in-loop evaluations compiled twice, 9 s each on 2 CPU cores). A rollout of replicated
+  parameters gains nothing from more devices, so every evaluation takes them from one. Arrays
+  spread over several processes are left as they are."""
+  import jax
+  leaves = jax.tree.leaves(params)
+  if not leaves or not all(getattr(x, "is_fully_addressable", True) for x in leaves):
+    return params
+  first = leaves[0]
+  device = (min(first.devices(), key=lambda d: d.id) if isinstance(first, jax.Array)
+            else jax.local_devices()[0])
+  return jax.device_put(params, jax.sharding.SingleDeviceSharding(device))
+
+
 class Evaluator:
   """A compiled batched evaluation of one policy in one env; `run(params)` -> summary dict.
   With `videos=N` and `render_env` (from `video_env()`) it keeps the first N episodes' states,
@@ -139,7 +159,7 @@ class Evaluator:
   def compile(self, params):
     import time as _t
     t0 = _t.time()
-    self._compiled = self._fn.lower(params, self.rng).compile()
+    self._compiled = self._fn.lower(on_one_device(params), self.rng).compile()
     self.compile_s = _t.time() - t0
     return self._compiled
 
@@ -152,7 +172,7 @@ class Evaluator:
       self.compile(params)
     rng = self.rng if seed is None else jax.random.PRNGKey(seed)
     t0 = time.time()
-    result = jax.block_until_ready(self._compiled(params, rng))
+    result = jax.block_until_ready(self._compiled(on_one_device(params), rng))
     elapsed = time.time() - t0
     return jax.device_get(result), elapsed
 

@@ -51,12 +51,10 @@ def test_collect_train_eval_beats_untrained(tmp_path):
   trained = result["summary"]["mean_max_coverage"]
 
   policy, _, meta = policy_lib.load(cfg.workdir)
-  # Committed to the device as the CLI's restored parameters are: uncommitted arrays lower to a
-  # program without their sharding annotations, whose cache key differs (a 9 s compile again).
-  untrained_params = jax.device_put(policy.init_params(jax.random.PRNGKey(0), meta["obs_dim"]),
-                                    jax.devices()[0])
+  untrained_params = policy.init_params(jax.random.PRNGKey(0), meta["obs_dim"])
   # The CLI's default eval seed, and its program (it keeps the strip episodes' states), so the
-  # test run's compilation cache serves this compile.
+  # test run's compilation cache serves this compile (the Evaluator places these uncommitted
+  # parameters as the CLI's restored ones: eval.on_one_device).
   ev = eval_lib.Evaluator("pusht", policy, 32, seed=100_000, keep_states=2)
   untrained_result, _ = ev.run_full(untrained_params)
   untrained = float(np.mean(untrained_result["max_coverage"]))

@@ -154,3 +154,30 @@ def test_chunk_policy_executes_receding_horizon_from_the_current_observation():
 def rollout_with(env, policy):
   from dpjax import rollout
   return rollout.rollout(env, policy, None, jax.random.PRNGKey(0), 1, n_steps=9, record=True)
+
+
+def test_evaluations_lower_one_program_however_the_parameters_are_placed():
+  """Restored (one device), from a train state (replicated over the data mesh) or sliced out of
+  a vmapped set (uncommitted): eval.on_one_device makes them one placement, so an evaluation of
+  any of them lowers to the same program text, the compilation cache's key (it once compiled
+  the in-loop evaluation of a vmapped set again, 9 s on 2 CPU cores)."""
+  from jax.sharding import Mesh, NamedSharding, PartitionSpec
+  from dpjax.eval import on_one_device
+  params = {"w": jnp.arange(6.0).reshape(2, 3), "b": jnp.ones(3)}
+  mesh = Mesh(np.array(jax.devices()[:1]), ("data",))
+  placed = {
+      "uncommitted": jax.tree.map(lambda x: jnp.stack([x, x])[1], params),
+      "one device": jax.device_put(params, jax.devices()[0]),
+      "replicated": jax.device_put(params, NamedSharding(mesh, PartitionSpec())),
+  }
+  fn = jax.jit(lambda p, x: jnp.tanh(x @ p["w"] + p["b"]))
+  x = jnp.ones((4, 2))
+  texts = {k: fn.lower(p, x).as_text() for k, p in placed.items()}
+  assert len(set(texts.values())) > 1  # the placements do change the program text
+  texts = {k: fn.lower(on_one_device(p), x).as_text() for k, p in placed.items()}
+  assert len(set(texts.values())) == 1, sorted(texts)
+  for p in placed.values():
+    moved = on_one_device(p)
+    for a, b in zip(jax.tree.leaves(moved), jax.tree.leaves(params)):
+      assert isinstance(a.sharding, jax.sharding.SingleDeviceSharding)
+      np.testing.assert_array_equal(a, b)
