@@ -164,7 +164,7 @@ def load_robomimic(path: str | os.PathLike, key_map: Mapping[str, str] | None = 
             raise DatasetError(f"{path}: a robomimic dataset needs a data/ group, found "
                                f"{sorted(f.keys())}")
         data_group = f["data"]
-        names = _demo_names(data_group, path)
+        names = all_names = _demo_names(data_group, path)
         masks = _filter_keys(h5py, f)
         if filter_key:
             if filter_key not in masks:
@@ -178,7 +178,7 @@ def load_robomimic(path: str | os.PathLike, key_map: Mapping[str, str] | None = 
             if not names:
                 raise DatasetError(f"{path}: mask/{filter_key} is empty")
         saved = data_group.attrs.get(META_ATTR)
-        written_by_dpjax = saved is not None and not key_map and not filter_key
+        written_by_dpjax = saved is not None and not key_map
         chunks: dict[str, list[np.ndarray]] = {}
         lengths = []
         expected = None  # the dpjax keys of the first demo: every demo must hold the same
@@ -230,6 +230,11 @@ def load_robomimic(path: str | os.PathLike, key_map: Mapping[str, str] | None = 
             data[key] = np.concatenate(parts, 0)
         if written_by_dpjax:
             meta = _json_attr(saved, f"{path}: data/ attribute {META_ATTR}")
+            if filter_key and isinstance(meta.get(PER_EPISODE_KEY), dict):
+                # dpjax writes episode i as demo_i: keep the per-episode lists of the subset
+                kept = [all_names.index(n) for n in names]
+                meta[PER_EPISODE_KEY] = {k: [v[i] for i in kept]
+                                         for k, v in meta[PER_EPISODE_KEY].items()}
         else:
             env_args = data_group.attrs.get("env_args")
             meta = {

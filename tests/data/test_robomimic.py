@@ -148,6 +148,14 @@ def test_writer_round_trips_a_store_exactly(tmp_path):
     save_dataset(store, out, fmt="robomimic")
   assert out.read_bytes() == before
   assert [p.name for p in tmp_path.iterdir()] == ["export.hdf5"]  # no temporary left behind
+  # a filter key added to such a file (robomimic's split tools do) keeps the dpjax names and meta
+  with h5py.File(out, "a") as f:
+    f.create_dataset("mask/ends", data=np.array([b"demo_0", b"demo_2"]))
+  ends_only = open_dataset(out, filter_key="ends")
+  assert ends_only.meta == {"env": "pusht", "per_episode": {"success": [True, True]}}
+  np.testing.assert_array_equal(ends_only.episode_lengths(), [3, 5])
+  np.testing.assert_array_equal(ends_only.data["obs/image_top"], store.data["obs/image_top"][
+      np.r_[0:3, 7:12]])
 
 
 def _nan(f):
