@@ -168,11 +168,12 @@ class Evaluator:
     the constructor's) picks the reset states and noise, so one compiled evaluation serves runs
     of several seeds (dpjax.seeds)."""
     import jax
+    params = on_one_device(params)  # placed once, outside the timed run
     if self._compiled is None:
       self.compile(params)
     rng = self.rng if seed is None else jax.random.PRNGKey(seed)
     t0 = time.time()
-    result = jax.block_until_ready(self._compiled(on_one_device(params), rng))
+    result = jax.block_until_ready(self._compiled(params, rng))
     elapsed = time.time() - t0
     return jax.device_get(result), elapsed
 

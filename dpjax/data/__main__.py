@@ -27,7 +27,8 @@ COMMANDS = ("inspect", "filter", "convert")
 if __name__ == "__main__":
   flags.DEFINE_string("keys", "", "rename/select source keys: SRC=DPJAX_KEY,...")
   flags.DEFINE_string("filter_key", "", "robomimic HDF5: read the demos of mask/<filter_key>")
-  flags.DEFINE_string("action_key", "action", "the action key (inspect, filter)")
+  flags.DEFINE_string("action_key", "action",
+                      "the action key (inspect, filter, convert --action_rotation_6d)")
   flags.DEFINE_string("ref", "", "inspect: take normalisation limits from this dataset instead")
   flags.DEFINE_string("plots", "", "inspect: write PNG plots into this directory")
   flags.DEFINE_string("json", "", "inspect: also write the report as JSON here")

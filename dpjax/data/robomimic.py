@@ -56,6 +56,7 @@ SUFFIXES = (".hdf5", ".h5")
 _DEMO = re.compile(r"demo_(\d+)$")
 # robomimic dataset name <-> dpjax key, for the per-frame arrays of a demo outside obs/
 _RENAMES = {"actions": "action", "states": "sim_state", "rewards": "reward", "dones": "done"}
+_UNRENAMES = {v: k for k, v in _RENAMES.items()}
 _IMAGE_SUFFIX = "_image"
 _SKIPPED_GROUPS = ("next_obs",)  # read only when key_map names them
 
@@ -94,9 +95,8 @@ def path_to_key(path: str) -> str:
 
 def key_to_path(key: str) -> str:
     """The robomimic path of dpjax key ``key``; the inverse of ``path_to_key`` for dpjax's keys."""
-    inverse = {v: k for k, v in _RENAMES.items()}
-    if key in inverse:
-        return inverse[key]
+    if key in _UNRENAMES:
+        return _UNRENAMES[key]
     if key.startswith("obs/image_") and len(key) > len("obs/image_"):
         return "obs/" + key[len("obs/image_"):] + _IMAGE_SUFFIX
     return key
@@ -189,7 +189,7 @@ def load_robomimic(path: str | os.PathLike, key_map: Mapping[str, str] | None = 
                 missing = sorted(set(key_map) - set(found))
                 if missing:
                     raise DatasetError(f"{where}: has no {missing}; it has {sorted(found)}")
-                plan = {src: key_map[src] for src in key_map}
+                plan = dict(key_map)
             else:
                 if "actions" not in found:
                     raise DatasetError(f"{where}: has no actions; it has {sorted(found)}")

@@ -98,31 +98,30 @@ def _check_starts(dim: int, starts: Sequence[int], six: bool) -> list[int]:
     return starts
 
 
+def _map_rotations(action: np.ndarray, starts: list[int], width: int, fn) -> np.ndarray:
+    """``action`` with each rotation (``width`` numbers; the one of axis-angle start s sits at
+    s + (width - 3) j after j earlier conversions) replaced by ``fn`` of it, in float64."""
+    parts, prev = [], 0
+    for j, s in enumerate(starts):
+        at = s + (width - 3) * j
+        parts += [action[..., prev:at].astype(np.float64), fn(action[..., at:at + width])]
+        prev = at + width
+    parts.append(action[..., prev:].astype(np.float64))
+    return np.concatenate(parts, -1).astype(action.dtype)
+
+
 def to_6d(action: np.ndarray, starts: Sequence[int]) -> np.ndarray:
     """[..., A] actions with axis-angle triples at ``starts`` -> [..., A + 3 len(starts)]."""
     action = np.asarray(action)
     starts = _check_starts(action.shape[-1], starts, six=False)
-    parts, prev = [], 0
-    for s in starts:
-        parts += [action[..., prev:s].astype(np.float64),
-                  matrix_to_6d(axis_angle_to_matrix(action[..., s:s + 3]))]
-        prev = s + 3
-    parts.append(action[..., prev:].astype(np.float64))
-    return np.concatenate(parts, -1).astype(action.dtype)
+    return _map_rotations(action, starts, 3, lambda v: matrix_to_6d(axis_angle_to_matrix(v)))
 
 
 def from_6d(action: np.ndarray, starts: Sequence[int]) -> np.ndarray:
     """The inverse of ``to_6d`` (``starts`` as given to it)."""
     action = np.asarray(action)
     starts = _check_starts(action.shape[-1], starts, six=True)
-    parts, prev = [], 0
-    for j, s in enumerate(starts):
-        s6 = s + 3 * j  # where this rotation's 6 numbers sit after the earlier conversions
-        parts += [action[..., prev:s6].astype(np.float64),
-                  matrix_to_axis_angle(matrix_from_6d(action[..., s6:s6 + 6]))]
-        prev = s6 + 6
-    parts.append(action[..., prev:].astype(np.float64))
-    return np.concatenate(parts, -1).astype(action.dtype)
+    return _map_rotations(action, starts, 6, lambda d: matrix_to_axis_angle(matrix_from_6d(d)))
 
 
 def convert_store(store, starts: Sequence[int], action_key: str = "action"):
