@@ -27,7 +27,8 @@ class TrainConfig:
   lrs: tuple[float, ...] = ()       # and/or these peak learning rates, into WORKDIR/lr_<lr>
                                     # (with --seeds: lr_<lr>_seed_<s>); () = just --lr
   # --- policy --------------------------------------------------------------------------------
-  policy: str = "diffusion"         # "diffusion" | "bc" (MSE regression baseline, same trunk)
+  policy: str = "diffusion"         # "diffusion" | "flow" (flow matching, pi0's objective,
+                                    # Euler sampling) | "bc" (MSE regression; all one trunk)
   obs_keys: tuple = ("keypoints",)  # observation entries concatenated as the condition
   n_obs: int = 2                    # observation steps per prediction (reference To = 2)
   n_action: int = 8                 # executed actions per prediction (reference Ta = 8)
@@ -63,8 +64,12 @@ class TrainConfig:
   num_train_timesteps: int = 100    # DDPM training steps (reference 100)
   prediction_type: str = "epsilon"  # "epsilon" | "sample" | "v_prediction"
   clip_sample: bool = True          # clip predicted x0 to [-1, 1] while sampling
-  sampler: str = "ddim"             # inference sampler: "ddim" | "ddpm"
-  num_inference_steps: int = 10     # denoising steps at inference (reference DDIM 10)
+  sampler: str = ""                 # inference sampler: "ddim" | "ddpm" (diffusion), "euler"
+                                    # (flow); "" = the policy's first (ddim, euler)
+  num_inference_steps: int = 10     # denoising (flow: Euler) steps at inference (reference
+                                    # DDIM 10)
+  flow_time_dist: str = "uniform"   # flow training times t in [0, 1]: "uniform" | "beta" (pi0's
+                                    # 0.001 + 0.999 Beta(1.5, 1), more weight near the noise)
   eta: float = 0.0                  # DDIM eta (0 = deterministic)
   timestep_spacing: str = "leading"  # inference timestep spacing: "leading" (reference) |
                                      # "trailing" (starts at T-1; better at 1-4 steps) | "linspace"
@@ -139,6 +144,7 @@ class TrainConfig:
     messages stay in one place; this runs before any data is read, so a bad flag costs nothing.
     """
     check_chunking(self.n_obs, self.n_action, self.horizon)
+    check_sampling(self)
     for name, low in _INT_RANGES:
       v = getattr(self, name)
       if isinstance(v, bool) or not isinstance(v, int) or v < low:
@@ -166,6 +172,30 @@ def check_chunking(n_obs: int, n_action: int, horizon: int) -> None:
         f"horizon {horizon} is too short: executing n_action={n_action} actions after "
         f"n_obs={n_obs} observation steps needs horizon >= n_obs - 1 + n_action = "
         f"{n_obs - 1 + n_action}")
+
+
+# Settings of the diffusion process that a flow policy has no use for, with their defaults.
+_DIFFUSION_ONLY = (("beta_schedule", "squaredcos_cap_v2"), ("num_train_timesteps", 100),
+                   ("prediction_type", "epsilon"), ("eta", 0.0), ("timestep_spacing", "leading"))
+# The policies' SAMPLERS (dpjax.policy), named here so that reading a config needs no jax.
+_SAMPLERS = {"diffusion": ("ddim", "ddpm"), "flow": ("euler",)}
+
+
+def check_sampling(cfg) -> None:
+  """The sampler fits the policy, and a flow policy is not given diffusion settings it would
+  ignore. `policy.make_policy` checks this too, so a checkpoint loaded with an inference override
+  (`dpjax.eval --timestep_spacing=...`) is held to it as well."""
+  samplers = _SAMPLERS.get(cfg.policy)
+  if samplers and cfg.sampler and cfg.sampler not in samplers:
+    raise ValueError(f"--sampler={cfg.sampler} does not sample a {cfg.policy} policy; use "
+                     f"{' or '.join(samplers)}")
+  if cfg.policy != "flow":
+    return
+  for name, default in _DIFFUSION_ONLY:
+    if getattr(cfg, name) != default:
+      raise ValueError(f"--{name}={getattr(cfg, name)} is a diffusion setting that --policy=flow "
+                       f"would ignore (flow matching has no noise schedule; it takes "
+                       f"--num_inference_steps Euler steps and --flow_time_dist)")
 
 
 # (field, least value) of the integer loop settings; 0 means "off" where the field says so.
@@ -204,10 +234,11 @@ RUNTIME_KEYS = frozenset({
 })
 
 CHOICES = {
-    "policy": ("diffusion", "bc"), "net": ("unet1d", "transformer"),
+    "policy": ("diffusion", "flow", "bc"), "net": ("unet1d", "transformer"),
     "obs_norm": ("limits", "gaussian"), "dtype": ("float32", "bfloat16"),
     "beta_schedule": ("linear", "scaled_linear", "squaredcos_cap_v2"),
-    "prediction_type": ("epsilon", "sample", "v_prediction"), "sampler": ("ddim", "ddpm"),
+    "prediction_type": ("epsilon", "sample", "v_prediction"),
+    "sampler": ("", "ddim", "ddpm", "euler"), "flow_time_dist": ("uniform", "beta"),
     "timestep_spacing": ("leading", "trailing", "linspace"),
     "lr_schedule": ("cosine", "constant"), "ema": ("warmup", "fixed", "off"),
 }

@@ -213,6 +213,8 @@ class DiffusionPolicy(ChunkPolicy):
   """Diffusion Policy (Chi et al. 2023): a denoiser over action chunks, conditioned on observations."""
 
   kind = "diffusion"
+  SAMPLERS = diffusion.METHODS              # what `with_sampler` and `dpjax.sweep` accept
+  TIMESTEP_SPACINGS = diffusion.TIMESTEP_SPACINGS
 
   def __init__(self, net, normalizer, chunk, action_dim, schedule: diffusion.NoiseSchedule,
                num_inference_steps: int = 10, sampler: str = "ddim", eta: float = 0.0,
@@ -223,12 +225,17 @@ class DiffusionPolicy(ChunkPolicy):
     self.sampler = sampler
     self.eta = float(eta)
     self.timestep_spacing = timestep_spacing
-    if self.sampler not in ("ddim", "ddpm"):
-      raise ValueError(f"unknown sampler {sampler!r}; use 'ddim' or 'ddpm'")
+    if self.sampler not in self.SAMPLERS:
+      raise ValueError(f"unknown sampler {sampler!r} for a diffusion policy; use one of "
+                       f"{', '.join(self.SAMPLERS)}")
     if not 1 <= self.num_inference_steps <= schedule.num_train_timesteps:
       raise ValueError(f"num_inference_steps={num_inference_steps} must be in "
                        f"[1, num_train_timesteps={schedule.num_train_timesteps}]")
     diffusion.check_timestep_spacing(timestep_spacing)
+
+  @property
+  def max_inference_steps(self) -> int:
+    return self.schedule.num_train_timesteps
 
   def with_sampler(self, sampler: str, num_inference_steps: int, eta: float = 0.0,
                    timestep_spacing: str | None = None):
@@ -265,6 +272,71 @@ class DiffusionPolicy(ChunkPolicy):
                             eta=self.eta, timestep_spacing=self.timestep_spacing)
 
 
+class FlowPolicy(ChunkPolicy):
+  """Flow matching over action chunks (the pi0 objective, `dpjax.diffusion.flow`): the same
+  denoiser regresses the velocity noise - x0 at x_t = (1 - t) x0 + t noise, and acting integrates
+  it from noise in `num_inference_steps` Euler steps. The network, conditioning and chunking are
+  the diffusion policy's; only the objective and the sampler differ, so the two compare 1:1."""
+
+  kind = "flow"
+  SAMPLERS = diffusion.flow.METHODS
+  TIMESTEP_SPACINGS = ("uniform",)          # Euler steps of 1/n from t = 1
+  max_inference_steps = None                # continuous time: any number of steps
+  eta = 0.0                                 # deterministic given the initial noise
+  timestep_spacing = "uniform"
+
+  def __init__(self, net, normalizer, chunk, action_dim, num_inference_steps: int = 10,
+               sampler: str = "euler", time_dist: str = "uniform", clip_sample: bool = True,
+               encoder=None, image_size: int = 0):
+    super().__init__(net, normalizer, chunk, action_dim, encoder, image_size)
+    self.num_inference_steps = int(num_inference_steps)
+    self.sampler = sampler
+    self.time_dist = time_dist
+    self.clip_sample = bool(clip_sample)
+    if sampler not in self.SAMPLERS:
+      raise ValueError(f"unknown sampler {sampler!r} for a flow policy; use one of "
+                       f"{', '.join(self.SAMPLERS)}")
+    if self.num_inference_steps < 1:
+      raise ValueError(f"num_inference_steps={num_inference_steps} must be >= 1")
+    diffusion.flow.check_time_dist(time_dist)
+
+  def with_sampler(self, sampler: str, num_inference_steps: int, eta: float = 0.0,
+                   timestep_spacing: str | None = None):
+    """The same trained policy with another number of Euler steps (`eta` and a 'uniform'
+    spacing are accepted for the diffusion policy's signature; nothing else is)."""
+    if eta:
+      raise ValueError(f"eta={eta}: a flow policy's Euler sampler is deterministic")
+    if timestep_spacing not in (None, *self.TIMESTEP_SPACINGS):
+      raise ValueError(f"timestep spacing {timestep_spacing!r}: a flow policy steps uniformly")
+    return FlowPolicy(self.net, self.normalizer, self.chunk, self.action_dim, num_inference_steps,
+                      sampler, self.time_dist, self.clip_sample, self.encoder, self.image_size)
+
+  def loss(self, params, batch, key):
+    """Velocity MSE on one batch of normalised windows {'obs': [B,n_obs,D], 'action': [B,H,Da]}."""
+    key_crop = None
+    if self.image_keys:
+      key, key_crop = jax.random.split(key)
+    key_noise, key_t, key_drop = jax.random.split(key, 3)
+    x0 = batch["action"]
+    noise = jax.random.normal(key_noise, x0.shape, x0.dtype)
+    t = diffusion.flow.sample_time(key_t, x0.shape[0], self.time_dist)
+    x_t = diffusion.flow.interpolate(x0, noise, t)
+    cond = self.batch_condition(params, batch, train=True, key=key_crop)
+    pred = self.apply_net(params, x_t, diffusion.flow.network_time(t), cond, train=True,
+                          key=key_drop)
+    target = diffusion.flow.velocity_target(x0, noise)
+    return jnp.mean(jnp.square(pred.astype(jnp.float32) - target))
+
+  def predict_chunk(self, params, cond, key):
+    shape = (cond.shape[0], self.chunk.horizon, self.action_dim)
+
+    def velocity(x_t, t):
+      return self.apply_net(params, x_t, diffusion.flow.network_time(t), cond).astype(jnp.float32)
+
+    return diffusion.flow.sample(velocity, key, shape, num_inference_steps=self.num_inference_steps,
+                                 method=self.sampler, clip=1.0 if self.clip_sample else None)
+
+
 class BCPolicy(ChunkPolicy):
   """Behaviour-cloning baseline: the same trunk regresses the action chunk with MSE.
 
@@ -298,6 +370,7 @@ def make_policy(cfg, normalizer: Normalizer, obs_dim: int, action_dim: int) -> C
   from dpjax import nets  # local: nets pull in flax modules only when a policy is built
   chunk = ChunkConfig(obs_keys=tuple(cfg.obs_keys), n_obs=cfg.n_obs, n_action=cfg.n_action,
                       horizon=cfg.horizon)
+  config_lib.check_sampling(cfg)
   encoder, image_size = make_encoder(cfg)
   dtype = jnp.bfloat16 if cfg.dtype == "bfloat16" else jnp.float32
   if cfg.net == "unet1d":
@@ -318,14 +391,20 @@ def make_policy(cfg, normalizer: Normalizer, obs_dim: int, action_dim: int) -> C
   del obs_dim  # the nets infer the condition width at init
   if cfg.policy == "bc":
     return BCPolicy(net, normalizer, chunk, action_dim, encoder, image_size)
+  if cfg.policy == "flow":
+    return FlowPolicy(net, normalizer, chunk, action_dim, cfg.num_inference_steps,
+                      cfg.sampler or FlowPolicy.SAMPLERS[0], cfg.flow_time_dist, cfg.clip_sample,
+                      encoder, image_size)
   if cfg.policy != "diffusion":
-    raise ValueError(f"unknown policy {cfg.policy!r}; use 'diffusion' or 'bc'")
+    raise ValueError(f"unknown policy {cfg.policy!r}; use one of "
+                     f"{', '.join(config_lib.CHOICES['policy'])}")
   schedule = diffusion.make_schedule(cfg.beta_schedule, cfg.num_train_timesteps,
                                      prediction_type=cfg.prediction_type,
                                      clip_sample=cfg.clip_sample)
   return DiffusionPolicy(net, normalizer, chunk, action_dim, schedule,
-                         num_inference_steps=cfg.num_inference_steps, sampler=cfg.sampler,
-                         eta=cfg.eta, encoder=encoder, image_size=image_size,
+                         num_inference_steps=cfg.num_inference_steps,
+                         sampler=cfg.sampler or DiffusionPolicy.SAMPLERS[0], eta=cfg.eta,
+                         encoder=encoder, image_size=image_size,
                          timestep_spacing=cfg.timestep_spacing)
 
 

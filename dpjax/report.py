@@ -24,8 +24,8 @@ n_action, n_obs and num_train_timesteps, averaged over the other axes per seed, 
 determine (beta_schedule cosine and linear both at num_train_timesteps 100) gets one line per
 value of that partner. Sweeps: success and latency vs inference steps, one
 line per sampler and action horizon (and timestep spacing: a column and a line split of their
-own where any point's spacing is not 'leading'; points without one, written before spacings were
-swept, count as 'leading').
+own where any point's spacing is not 'leading' or a flow sweep's 'uniform'; points without one,
+written before spacings were swept, count as 'leading').
 
 Writes OUT/report.csv, OUT/report.md and OUT/*.png (default OUT: DIR/report); prints the table.
 """
@@ -382,9 +382,10 @@ def _spacing(point: dict) -> str:
 
 
 def shows_spacing(sweep: dict) -> bool:
-  """Whether a sweep's report names timestep spacings: only where a point's is not 'leading',
-  so a sweep of the reference spacing alone reads as it did before spacings were swept."""
-  return any(_spacing(p) != "leading" for p in sweep.get("points", []))
+  """Whether a sweep's report names timestep spacings: only where a point's is not 'leading' (or
+  'uniform', a flow policy's only one), so a sweep of the reference spacing alone reads as it did
+  before spacings were swept."""
+  return any(_spacing(p) not in ("leading", "uniform") for p in sweep.get("points", []))
 
 
 def _spacing_order(spacing: str) -> tuple:

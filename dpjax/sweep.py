@@ -42,9 +42,11 @@ Samplers (dpjax.diffusion.sample):
         al.'s sampler (for every spacing). n == 1 equals DDIM-1: exactly with 'leading' and
         'linspace' (no noise is added at t = 0), to ~1e-10 with 'trailing' (the step from T - 1
         to clean has zero variance, clamped at 1e-20).
-Refused (error, exit 1): n outside [1, T], unknown samplers or timestep spacings, n_action that
-the policy's chunk cannot execute (n_action > horizon - n_obs + 1), and non-diffusion (BC)
-checkpoints.
+  euler flow-matching checkpoints (--policy=flow): n Euler steps of 1/n from t = 1, any n >= 1;
+        their only spacing is 'uniform' (the header's num_train_timesteps is null).
+Refused (error, exit 1): n outside [1, T], unknown samplers or timestep spacings (a diffusion
+sampler on a flow checkpoint and the other way round), n_action that the policy's chunk cannot
+execute (n_action > horizon - n_obs + 1), and BC checkpoints.
 """
 from __future__ import annotations
 
@@ -65,7 +67,8 @@ def define_flags():
   flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)", lower_bound=0)
   flags.DEFINE_integer("seed", 100_000, "seed of the reset states and noise, shared by all points")
   flags.DEFINE_list("num_inference_steps", [], "denoising steps to sweep (default: checkpoint's)")
-  flags.DEFINE_list("samplers", [], "samplers to sweep: ddim, ddpm (default: checkpoint's)")
+  flags.DEFINE_list("samplers", [], "samplers to sweep: ddim, ddpm (diffusion), euler (flow) "
+                    "(default: checkpoint's)")
   flags.DEFINE_list("n_action", [], "executed actions per replan to sweep (default: checkpoint's)")
   flags.DEFINE_list("timestep_spacings", [], "inference timestep spacings to sweep: leading, "
                     "trailing, linspace (default: checkpoint's)")
@@ -78,6 +81,10 @@ class SweepError(ValueError):
   """A sweep that cannot run as asked (bad settings, or an OUT written for another sweep)."""
 
 
+# The reference's DDIM spacing and flow matching's only one: not worth a column or a log word.
+_DEFAULT_SPACINGS = frozenset({"leading", "uniform"})
+
+
 def point_key(p: dict) -> tuple:
   """(sampler, steps, n_action, timestep_spacing); points written before spacings were swept
   have no "timestep_spacing" and ran with 'leading'."""
@@ -88,26 +95,28 @@ def point_key(p: dict) -> tuple:
 def plan(policy, steps, samplers, n_actions, spacings=()) -> list[tuple[str, int, int, str]]:
   """The (sampler, steps, n_action, timestep_spacing) points, every one checked before any
   evaluation runs. Empty lists mean the checkpoint's own value."""
-  from dpjax import diffusion, policy as policy_lib
-  if policy.kind != "diffusion":
+  from dpjax import policy as policy_lib
+  if not hasattr(policy, "with_sampler"):
     raise SweepError(f"the checkpoint holds a {policy.kind!r} policy: it has no sampler or "
                      f"inference steps to sweep (use python -m dpjax.eval --n_action=...)")
-  total = policy.schedule.num_train_timesteps
+  total = policy.max_inference_steps  # None: any number (flow matching's continuous time)
   steps = [int(s) for s in (steps or [policy.num_inference_steps])]
   samplers = list(samplers or [policy.sampler])
   n_actions = [int(n) for n in (n_actions or [policy.chunk.n_action])]
   spacings = list(spacings or [policy.timestep_spacing])
   for s in steps:
-    if not 1 <= s <= total:
+    if s < 1 or (total is not None and s > total):
       raise SweepError(f"num_inference_steps={s} is not in [1, num_train_timesteps={total}] "
-                       f"of this checkpoint")
+                       f"of this checkpoint" if total is not None else
+                       f"num_inference_steps={s} must be >= 1")
   for m in samplers:
-    if m not in diffusion.METHODS:
-      raise SweepError(f"unknown sampler {m!r}; use one of {list(diffusion.METHODS)}")
+    if m not in policy.SAMPLERS:
+      raise SweepError(f"unknown sampler {m!r} for a {policy.kind} policy; use one of "
+                       f"{list(policy.SAMPLERS)}")
   for sp in spacings:
-    if sp not in diffusion.TIMESTEP_SPACINGS:
-      raise SweepError(f"unknown timestep spacing {sp!r}; use one of "
-                       f"{list(diffusion.TIMESTEP_SPACINGS)}")
+    if sp not in policy.TIMESTEP_SPACINGS:
+      raise SweepError(f"unknown timestep spacing {sp!r} for a {policy.kind} policy; use one of "
+                       f"{list(policy.TIMESTEP_SPACINGS)}")
   c = policy.chunk
   for n in n_actions:
     try:
@@ -180,15 +189,15 @@ def sweep(checkpoint: str, env, episodes: int, steps, samplers, n_actions, seed:
   # Points are comparable only under one header; latencies only on one kind of device.
   header = dict(checkpoint=ckpt_lib.resolve_dir(checkpoint), step=int(step), env=env_name,
                 episodes=int(episodes), seed=int(seed), steps=n_steps, eta=policy.eta,
-                num_train_timesteps=policy.schedule.num_train_timesteps, use_ema=bool(use_ema),
+                num_train_timesteps=policy.max_inference_steps, use_ema=bool(use_ema),
                 device=str(jax.devices()[0].device_kind))
   done = _resume(path, header)
   have = {point_key(p) for p in done}
   result = dict(header, points=done)
   for sampler, k, n, spacing in points:
-    # The spacing is named only where it is not the reference's (log lines read as before).
+    # The spacing is named only where it is not the sampler's default (log lines read as before).
     name = f"{sampler} steps={k} n_action={n}" + (
-        f" spacing={spacing}" if spacing != "leading" else "")
+        f" spacing={spacing}" if spacing not in _DEFAULT_SPACINGS else "")
     if (sampler, k, n, spacing) in have:
       log(f"skip {name}: already in {path}")
       continue
@@ -214,7 +223,7 @@ def format_table(points: list[dict]) -> str:
   """A Markdown table, one row per point (a spacing column where any point is not 'leading')."""
   spacings = {point_key(p)[3] for p in points}
   cols = [("sampler", "sampler"), ("num_inference_steps", "steps"), ("n_action", "n_action")]
-  if spacings - {"leading"}:
+  if spacings - _DEFAULT_SPACINGS:
     cols.append(("timestep_spacing", "spacing"))
   cols += [("success_rate", "success"), ("mean_max_coverage", "mean max coverage"),
            ("mean_score", "mean max score"), ("smoothness", "smoothness"),

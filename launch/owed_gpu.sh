@@ -8,6 +8,8 @@
 #           500-episode evaluations (launch/robots_gpu.sh), with the Push-T horizon grid beside
 #           it unless GRID=0 (PAR runs at a time, GRID_T seconds)
 #   MODE=g  the horizon grid alone (resumes from experiments/results/2026-12-14d_h100's 9 runs)
+#   MODE=f  the flow-matching vs diffusion grid (experiments/grids/pusht_flow_short.json, 9 runs;
+#           PAR at a time, GRID_T seconds)
 #   MODE=s  within BUDGET seconds: the option check, the one-GPU rows of launch.scaling (state
 #           and image policies; measured 2026-12-15, BENCHMARKS.md), the MPC demos if missing
 #   MODE=s BUDGET=330 bash launch/owed_gpu.sh       (needs .whl from ../shared/device/wheels.sh
@@ -33,17 +35,18 @@ xla_check() {  # does this jaxlib take the XLA:CPU option of dpjax/xla_cpu.py?
   python -c "import jax, jax.numpy as jnp; from dpjax import xla_cpu; x = jax.device_put(jnp.ones(2), jax.devices('cpu')[0]); print(xla_cpu.OPTIONS, jax.jit(lambda x: x + 1, compiler_options=xla_cpu.OPTIONS)(x))" > $R/xla_cpu_check.txt 2>&1
   echo "rc=$?" >> $R/xla_cpu_check.txt
 }
+G=pusht_horizons_short; [ $mode = f ] && G=pusht_flow_short
 savegrid() {
   mkdir -p $R/grid
-  python -m launch.grid status grids/pusht_horizons_short > $R/grid/status.txt 2>&1
-  python -m dpjax.report grids/pusht_horizons_short > $R/grid/report.log 2>&1
-  tar -C grids --exclude=checkpoints --exclude=best -cf - pusht_horizons_short | tar -C $R/grid -xf -
+  python -m launch.grid status grids/$G > $R/grid/status.txt 2>&1
+  python -m dpjax.report grids/$G > $R/grid/report.log 2>&1
+  tar -C grids --exclude=checkpoints --exclude=best -cf - $G | tar -C $R/grid -xf -
 }
 grid() {
-  [ -d grids/pusht_horizons_short ] || { mkdir -p grids; cp -r experiments/results/2026-12-14d_h100/grid_pusht_horizons_short grids/pusht_horizons_short; }
+  [ -d grids/$G ] || [ $G != pusht_horizons_short ] || { mkdir -p grids; cp -r experiments/results/2026-12-14d_h100/grid_pusht_horizons_short grids/$G; }
   ( while sleep 60; do savegrid; done ) >/dev/null 2>&1 & local sg=$!
-  timeout $1 python -m launch.grid launch experiments/grids/pusht_horizons_short.json \
-    --grid_dir=grids/pusht_horizons_short --parallel=${PAR:-6} --devices=0 > $R/grid_launch_$mode.log 2>&1
+  timeout $1 python -m launch.grid launch experiments/grids/$G.json \
+    --grid_dir=grids/$G --parallel=${PAR:-6} --devices=0 > $R/grid_launch_$mode.log 2>&1
   kill $sg; savegrid
 }
 if [ $mode = a ]; then
@@ -55,7 +58,7 @@ if [ $mode = a ]; then
   [ -f runs/hand_reorient/demos/meta.json ] || { ( until [ -f runs/hand_reorient/demos/meta.json ]; do sleep 5; done; sleep 3; cp -r runs/hand_reorient/demos $R/reorient_demos ) & wpid=$!; }
   REORIENT_COLLECT_FLAGS=--steps=40 PHYSICS=skip TASKS=hand_reorient MPC_EPISODES=0 STEPS=${RSTEPS:-5000} BC_STEPS=${RBC_STEPS:-4000} TIME_LIMIT=${RTL:-170} OUT=$R/robots timeout $((T+10)) bash launch/robots_gpu.sh > $R/robots.log 2>&1
   sleep 5; [ -n "$wpid" ] && kill $wpid 2>/dev/null; [ -n "$gpid" ] && wait $gpid
-elif [ $mode = g ]; then
+elif [ $mode = g ] || [ $mode = f ]; then
   grid $T
 else
   # MODE=s: within BUDGET seconds of the start: the jaxlib check, the one-GPU scaling rows, then

@@ -731,7 +731,8 @@ def test_slurm_status_and_cancel(tmp_path):
 
 
 @pytest.mark.parametrize("name,n_runs", [("pusht_horizons", 27), ("pusht_horizons_short", 27),
-                                         ("pusht_diffusion_short", 12), ("pusht_cpu_2x2", 4)])
+                                         ("pusht_diffusion_short", 12), ("pusht_flow_short", 9),
+                                         ("pusht_cpu_2x2", 4)])
 def test_shipped_grids_expand_and_pass_the_trainer_checks(tmp_path, name, n_runs):
   with grid._chdir(ROOT):  # spec paths are relative to the repository root
     spec = grid.load_spec(f"experiments/grids/{name}.json")
@@ -747,3 +748,6 @@ def test_shipped_grids_expand_and_pass_the_trainer_checks(tmp_path, name, n_runs
     assert {(r.overrides["num_train_timesteps"], r.overrides["beta_schedule"]) for r in runs} == {
         (10, "squaredcos_cap_v2"), (50, "squaredcos_cap_v2"), (100, "squaredcos_cap_v2"),
         (100, "linear")}
+  if name == "pusht_flow_short":  # each policy with its own sampler (the base flagfile's is DDIM)
+    assert {(r.overrides["policy"], r.overrides["flow_time_dist"]) for r in runs} == {
+        ("diffusion", "uniform"), ("flow", "uniform"), ("flow", "beta")}

@@ -88,9 +88,9 @@ def _quiet(*a, **k):
   pass
 
 
-def _make_ckpt(workdir, drop_config_keys=()):
-  """A tiny untrained diffusion checkpoint in `workdir`; its stored config lacks
-  `drop_config_keys` (a checkpoint saved before those fields existed)."""
+def _make_ckpt(workdir, drop_config_keys=(), **overrides):
+  """A tiny untrained diffusion checkpoint in `workdir` (another policy through `overrides`); its
+  stored config lacks `drop_config_keys` (a checkpoint saved before those fields existed)."""
   import jax
   from dpjax import checkpoint, policy as policy_lib, state as state_lib
   from dpjax.data.normalize import Normalizer
@@ -98,6 +98,7 @@ def _make_ckpt(workdir, drop_config_keys=()):
   cfg = tiny_config(workdir=workdir, obs_keys=("state",), n_obs=2, n_action=4, horizon=8,
                     down_dims=(8,), step_embed_dim=8, n_groups=4, kernel_size=3,
                     num_train_timesteps=T_TRAIN, num_inference_steps=2, sampler="ddim")
+  cfg = cfg.replace(**overrides)
   rng = np.random.default_rng(0)
   norm = Normalizer.fit({"obs": rng.uniform(-1, 1, (64, 2)), "action": rng.uniform(-1, 1, (64, 2))},
                         {"obs": "limits", "action": "limits"})
@@ -199,6 +200,7 @@ def test_sweep_paired_points_resume_and_skip(ckpt, tmp_path):
     ([T_TRAIN + 1], ["ddim"], [4], r"num_inference_steps=9 is not in \[1, num_train_timesteps=8\]"),
     ([0], ["ddim"], [4], "num_inference_steps=0"),
     ([2], ["dpm"], [4], "unknown sampler 'dpm'"),
+    ([2], ["euler"], [4], "unknown sampler 'euler' for a diffusion policy"),
     ([2], ["ddim"], [8], r"n_action=8 does not fit .* must be in \[1, 7\]"),
 ])
 def test_sweep_refuses_bad_settings_before_evaluating(ckpt, tmp_path, steps, samplers, n_actions,
@@ -208,6 +210,36 @@ def test_sweep_refuses_bad_settings_before_evaluating(ckpt, tmp_path, steps, sam
   with pytest.raises(sweep_lib.SweepError, match=match):
     sweep_lib.sweep(ckpt, TOY, 4, steps, samplers, n_actions, 0, str(out), log=_quiet)
   assert not (out / "sweep.json").exists()
+
+
+def test_flow_checkpoint_sweeps_euler_steps_past_the_diffusion_range(tmp_path):
+  """A flow-matching checkpoint: Euler steps in any number (continuous time), no diffusion
+  sampler, spacing or other diffusion setting, and points that differ with the step count."""
+  from dpjax import policy as policy_lib, sweep as sweep_lib
+  ckpt = _make_ckpt(str(tmp_path / "flow"), policy="flow", sampler="", num_train_timesteps=100)
+  policy, _, _ = policy_lib.load(ckpt)
+  assert (policy.kind, policy.sampler, policy.max_inference_steps) == ("flow", "euler", None)
+  assert sweep_lib.plan(policy, [], [], []) == [("euler", 2, 4, "uniform")]
+  assert len(sweep_lib.plan(policy, [1, 16, 500], [], [])) == 3
+  with pytest.raises(sweep_lib.SweepError, match="unknown sampler 'ddim' for a flow policy"):
+    sweep_lib.plan(policy, [2], ["ddim"], [])
+  with pytest.raises(sweep_lib.SweepError, match="spacing 'trailing' for a flow policy"):
+    sweep_lib.plan(policy, [2], [], [], ["trailing"])
+  for override in (dict(timestep_spacing="trailing"), dict(eta=0.5), dict(sampler="ddpm")):
+    with pytest.raises(ValueError, match="diffusion setting|does not sample a flow policy"):
+      policy_lib.load(ckpt, **override)
+
+  logs = []
+  out = str(tmp_path / "sw")
+  result = sweep_lib.sweep(ckpt, TOY, 16, [1, 3], [], [4], 7, out, log=logs.append,
+                           latency_iters=2)
+  assert [line.split(":")[0] for line in logs] == ["eval euler steps=1 n_action=4",
+                                                   "eval euler steps=3 n_action=4"]
+  assert result["num_train_timesteps"] is None and result["eta"] == 0.0
+  one, three = result["points"]
+  assert _metrics(one["summary"]) != _metrics(three["summary"])
+  table = sweep_lib.format_table(result["points"])
+  assert "| euler | 3 | 4 |" in table and "spacing" not in table
 
 
 def test_policy_timestep_spacing_reaches_the_sampler(ckpt):

@@ -22,8 +22,9 @@ def _params(workdir, ema=False):
   return jax.tree.leaves(jax.device_get(params))
 
 
-def test_diffusion_samples_both_modes_where_regression_averages(tmp_path):
-  """The defining property of diffusion policies (Chi et al. Fig. 3) on a bimodal dataset."""
+def test_diffusion_and_flow_sample_both_modes_where_regression_averages(tmp_path):
+  """The defining property of diffusion policies (Chi et al. Fig. 3) on a bimodal dataset, shared
+  by flow matching; BC's regression averages the modes."""
   import jax
   import jax.numpy as jnp
   from dpjax import policy as policy_lib, train
@@ -37,17 +38,30 @@ def test_diffusion_samples_both_modes_where_regression_averages(tmp_path):
                 num_train_timesteps=100, num_inference_steps=10, sampler="ddim")
   train.train(tiny_config(workdir=str(tmp_path / "dp"), **common), log=_quiet)
   train.train(tiny_config(workdir=str(tmp_path / "bc"), policy="bc", **common), log=_quiet)
+  # Flow matching with the same trunk and budget (its Euler sampler, not DDIM), 10 steps.
+  train.train(tiny_config(workdir=str(tmp_path / "flow"), policy="flow",
+                          **dict(common, sampler="")), log=_quiet)
 
   obs = jnp.tile(jnp.array([0.3, -0.2]), (256, 2, 1))
-  dp, dp_params, _ = policy_lib.load(str(tmp_path / "dp"))
-  chunks = dp.normalizer.unnormalize(
-      "action", dp.predict_chunk(dp_params, dp.condition(dp.normalizer.normalize("obs", obs)),
-                                 jax.random.PRNGKey(1)))
-  means = np.asarray(chunks).mean(axis=1)  # [256, 2]
-  mode_pos = np.linalg.norm(means - [0.8, 0.5], axis=1) < 0.2
-  mode_neg = np.linalg.norm(means + [0.8, 0.5], axis=1) < 0.2
-  assert mode_pos.mean() + mode_neg.mean() > 0.9, "samples should sit on one of the two modes"
-  assert 0.3 < mode_pos.mean() < 0.7, f"both modes in roughly equal shares, got {mode_pos.mean()}"
+
+  def chunk_means(workdir, **overrides):
+    pol, params, _ = policy_lib.load(str(tmp_path / workdir), **overrides)
+    chunks = pol.normalizer.unnormalize(
+        "action", pol.predict_chunk(params, pol.condition(pol.normalizer.normalize("obs", obs)),
+                                    jax.random.PRNGKey(1)))
+    return np.asarray(chunks).mean(axis=1)  # [256, 2]
+
+  for name in ("dp", "flow"):
+    means = chunk_means(name)
+    mode_pos = np.linalg.norm(means - [0.8, 0.5], axis=1) < 0.2
+    mode_neg = np.linalg.norm(means + [0.8, 0.5], axis=1) < 0.2
+    assert mode_pos.mean() + mode_neg.mean() > 0.9, f"{name}: samples should sit on a mode"
+    assert 0.3 < mode_pos.mean() < 0.7, f"{name}: both modes in roughly equal shares, got " \
+                                        f"{mode_pos.mean()}"
+  # One Euler step from pure noise is the learned field's conditional mean E[x0]: the average of
+  # the two modes, as regression gives (tests/diffusion/test_flow.py has the closed form).
+  one_step = chunk_means("flow", num_inference_steps=1).mean(axis=0)
+  assert np.linalg.norm(one_step) < 0.3, one_step
 
   bc, bc_params, _ = policy_lib.load(str(tmp_path / "bc"))
   bc_chunk = bc.normalizer.unnormalize(
@@ -189,7 +203,8 @@ print('processes', jax.process_count(), 'devices', len(jax.devices()),
 
 @pytest.mark.parametrize("case", ["unknown_flag", "missing_dataset", "nan_dataset", "bad_horizon",
                                   "short_episodes", "zero_obs", "zero_ckpt_every",
-                                  "eval_env_mismatch", "seeds_eval_env_mismatch"])
+                                  "eval_env_mismatch", "seeds_eval_env_mismatch",
+                                  "flow_with_ddim"])
 def test_train_cli_rejects_bad_input(tmp_path, case):
   data = write_random(tmp_path / "data")
   args = ["-m", "dpjax.train", f"--workdir={tmp_path / 'run'}", f"--dataset={data}",
@@ -221,6 +236,9 @@ def test_train_cli_rejects_bad_input(tmp_path, case):
   elif case == "zero_obs":  # once an internal window-padding error, not naming the flag
     args.append("--n_obs=0")
     expect = "--n_obs=0 must be"
+  elif case == "flow_with_ddim":  # a diffusion flagfile's sampler under --policy=flow
+    args += ["--policy=flow", "--sampler=ddim"]
+    expect = "--sampler=ddim does not sample a flow policy; use euler"
   elif case == "zero_ckpt_every":  # once a ZeroDivisionError traceback at the first step
     args.append("--ckpt_every=0")
     expect = "--ckpt_every=0 must be"
@@ -249,6 +267,29 @@ def test_config_check_names_the_bad_flag(field, value):
   assert TrainConfig().check() == TrainConfig()  # the reference defaults are all usable
   with pytest.raises(ValueError, match=f"--{field}="):
     TrainConfig().replace(**{field: value}).check()
+
+
+@pytest.mark.parametrize("policy,field,value,match", [
+    ("flow", "sampler", "ddim", "does not sample a flow policy; use euler"),
+    ("diffusion", "sampler", "euler", "does not sample a diffusion policy; use ddim or ddpm"),
+    ("flow", "beta_schedule", "linear", "diffusion setting that --policy=flow would ignore"),
+    ("flow", "prediction_type", "sample", "diffusion setting"),
+    ("flow", "timestep_spacing", "trailing", "diffusion setting"),
+    ("flow", "eta", 0.5, "diffusion setting"),
+    ("flow", "num_train_timesteps", 50, "diffusion setting")])
+def test_config_check_keeps_diffusion_and_flow_settings_apart(policy, field, value, match):
+  from dpjax import config, policy as policy_lib
+  from dpjax.config import TrainConfig
+  # config.py names the samplers without importing jax: they must be the policies' own
+  assert config._SAMPLERS == {"diffusion": policy_lib.DiffusionPolicy.SAMPLERS,
+                              "flow": policy_lib.FlowPolicy.SAMPLERS}
+  assert set(config.CHOICES["sampler"]) == {"", *sum(config._SAMPLERS.values(), ())}
+  for ok in ("diffusion", "flow", "bc"):
+    TrainConfig(policy=ok).check()
+  TrainConfig(policy="flow", sampler="euler", flow_time_dist="beta").check()
+  TrainConfig(policy="bc", beta_schedule="linear").check()  # BC ignores all of them, as before
+  with pytest.raises(ValueError, match=f"--{field}={value}.*{match}"):
+    TrainConfig(policy=policy, **{field: value}).check()
 
 
 def test_eval_videos_need_an_eval_env_and_pyav(tmp_path, random_dataset, monkeypatch):

@@ -1,4 +1,4 @@
-"""Diffusion process: noise schedules, forward noising and samplers."""
+"""Diffusion process: noise schedules, forward noising and samplers; `flow`: flow matching."""
 
 from dpjax.diffusion.samplers import (
     METHODS,
@@ -23,6 +23,8 @@ from dpjax.diffusion.schedules import (
     training_target,
 )
 
+from dpjax.diffusion import flow
+
 __all__ = [
     "METHODS",
     "PREDICTION_TYPES",
@@ -30,6 +32,7 @@ __all__ = [
     "TIMESTEP_SPACINGS",
     "NoiseSchedule",
     "add_noise",
+    "flow",
     "alpha_cumprod_at",
     "check_timestep_spacing",
     "log_alpha_cumprod_at",

@@ -256,6 +256,21 @@ def _initial_shape(x_T) -> Optional[Tuple[int, ...]]:
     return None
 
 
+def initial_noise(key: jax.Array, x_T: Union[Sequence[int], jnp.ndarray]) -> jnp.ndarray:
+    """The chain's start: float32 N(0, I) drawn from ``key`` when ``x_T`` is a shape (B, ...),
+    else ``x_T`` itself (floating point, with a leading batch axis)."""
+    shape = _initial_shape(x_T)
+    if shape is not None:
+        x = jax.random.normal(key, shape, jnp.float32)
+    else:
+        x = jnp.asarray(x_T)
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            raise ValueError(f"initial noise must be floating point, got {x.dtype}")
+    if x.ndim < 1:
+        raise ValueError(f"x_T needs a leading batch dimension, got shape {x.shape}")
+    return x
+
+
 def sample(
     denoise_fn: DenoiseFn,
     schedule: NoiseSchedule,
@@ -300,15 +315,7 @@ def sample(
         schedule.num_train_timesteps, num_inference_steps, timestep_spacing
     )
     init_key, loop_key = jax.random.split(rng)
-    shape = _initial_shape(x_T)
-    if shape is not None:
-        x = jax.random.normal(init_key, shape, jnp.float32)
-    else:
-        x = jnp.asarray(x_T)
-        if not jnp.issubdtype(x.dtype, jnp.floating):
-            raise ValueError(f"initial noise must be floating point, got {x.dtype}")
-    if x.ndim < 1:
-        raise ValueError(f"x_T needs a leading batch dimension, got shape {x.shape}")
+    x = initial_noise(init_key, x_T)
     batch = x.shape[0]
     step_keys = jax.random.split(loop_key, num_inference_steps)
     # Deterministic DDIM draws no noise at all.
