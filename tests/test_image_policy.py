@@ -125,7 +125,9 @@ def test_sweep_of_an_image_checkpoint_reproduces_its_evaluation(trained, tmp_pat
                     str(tmp_path / "sweep"), log=_quiet, episode_steps=cfg.eval_steps,
                     latency_iters=1)
   (point,) = out["points"]
-  assert (point["sampler"], point["num_inference_steps"]) == (cfg.sampler, cfg.num_inference_steps)
+  # the config's sampler "" is the diffusion policy's first, DDIM
+  assert (point["sampler"], point["num_inference_steps"]) == (cfg.sampler or "ddim",
+                                                              cfg.num_inference_steps)
   for k in ("mean_score", "smoothness", "mean_max_coverage"):
     assert point["summary"][k] == pytest.approx(metrics[f"eval_{k}"], rel=1e-5, abs=1e-6), k
 
