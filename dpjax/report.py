@@ -443,10 +443,12 @@ def report_sweep(sweep_dir: str, out: str) -> str:
     lines.append("| " + " | ".join([str(r["setting"][a]) for a in axes]
                                    + [_fmt(r[k][0]) for k, _, _ in METRICS]) + " |")
   table = "\n".join(lines)
+  T = sweep.get("num_train_timesteps")
+  # a flow-matching checkpoint's sweep has no T: its time is continuous
+  process = f"num_train_timesteps {T}" if T is not None else "flow matching (Euler steps)"
   md = [f"# Sweep of {sweep.get('checkpoint')}", "",
         f"env {sweep.get('env')}, {sweep.get('episodes')} episodes per point, seed "
-        f"{sweep.get('seed')} (same reset states for every point), "
-        f"num_train_timesteps {sweep.get('num_train_timesteps')}.", "", table, "",
+        f"{sweep.get('seed')} (same reset states for every point), {process}.", "", table, "",
         "## Best setting", ""]
   md += best_lines(rows, lambda r: _setting_text(r["setting"]))
   with open(os.path.join(out, "report.md"), "w") as f:

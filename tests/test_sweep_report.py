@@ -215,7 +215,7 @@ def test_sweep_refuses_bad_settings_before_evaluating(ckpt, tmp_path, steps, sam
 def test_flow_checkpoint_sweeps_euler_steps_past_the_diffusion_range(tmp_path):
   """A flow-matching checkpoint: Euler steps in any number (continuous time), no diffusion
   sampler, spacing or other diffusion setting, and points that differ with the step count."""
-  from dpjax import policy as policy_lib, sweep as sweep_lib
+  from dpjax import policy as policy_lib, report, sweep as sweep_lib
   ckpt = _make_ckpt(str(tmp_path / "flow"), policy="flow", sampler="", num_train_timesteps=100)
   policy, _, _ = policy_lib.load(ckpt)
   assert (policy.kind, policy.sampler, policy.max_inference_steps) == ("flow", "euler", None)
@@ -240,6 +240,10 @@ def test_flow_checkpoint_sweeps_euler_steps_past_the_diffusion_range(tmp_path):
   assert _metrics(one["summary"]) != _metrics(three["summary"])
   table = sweep_lib.format_table(result["points"])
   assert "| euler | 3 | 4 |" in table and "spacing" not in table
+  report.report(out, str(tmp_path / "rep"))  # its only spacing, 'uniform', is not a column
+  with open(tmp_path / "rep" / "report.md") as f:
+    md = f.read()
+  assert "flow matching (Euler steps)" in md and "spacing" not in md and "| euler | 3 | 4 |" in md
 
 
 def test_policy_timestep_spacing_reaches_the_sampler(ckpt):
