@@ -64,8 +64,9 @@ class TrainConfig:
   num_train_timesteps: int = 100    # DDPM training steps (reference 100)
   prediction_type: str = "epsilon"  # "epsilon" | "sample" | "v_prediction"
   clip_sample: bool = True          # clip predicted x0 to [-1, 1] while sampling
-  sampler: str = ""                 # inference sampler: "ddim" | "ddpm" (diffusion), "euler"
-                                    # (flow); "" = the policy's first (ddim, euler)
+  sampler: str = ""                 # inference sampler: "ddim" | "ddpm" (diffusion), "euler" |
+                                    # "midpoint" (flow; 2 calls a step); "" = the policy's first
+                                    # (ddim, euler)
   num_inference_steps: int = 10     # denoising (flow: Euler) steps at inference (reference
                                     # DDIM 10)
   flow_time_dist: str = "uniform"   # flow training times t in [0, 1]: "uniform" | "beta" (pi0's
@@ -178,7 +179,7 @@ def check_chunking(n_obs: int, n_action: int, horizon: int) -> None:
 _DIFFUSION_ONLY = (("beta_schedule", "squaredcos_cap_v2"), ("num_train_timesteps", 100),
                    ("prediction_type", "epsilon"), ("eta", 0.0), ("timestep_spacing", "leading"))
 # The policies' SAMPLERS (dpjax.policy), named here so that reading a config needs no jax.
-_SAMPLERS = {"diffusion": ("ddim", "ddpm"), "flow": ("euler",)}
+_SAMPLERS = {"diffusion": ("ddim", "ddpm"), "flow": ("euler", "midpoint")}
 
 
 def check_sampling(cfg) -> None:
@@ -238,7 +239,7 @@ CHOICES = {
     "obs_norm": ("limits", "gaussian"), "dtype": ("float32", "bfloat16"),
     "beta_schedule": ("linear", "scaled_linear", "squaredcos_cap_v2"),
     "prediction_type": ("epsilon", "sample", "v_prediction"),
-    "sampler": ("", "ddim", "ddpm", "euler"), "flow_time_dist": ("uniform", "beta"),
+    "sampler": ("", "ddim", "ddpm", "euler", "midpoint"), "flow_time_dist": ("uniform", "beta"),
     "timestep_spacing": ("leading", "trailing", "linspace"),
     "lr_schedule": ("cosine", "constant"), "ema": ("warmup", "fixed", "off"),
 }

@@ -29,8 +29,9 @@ def define_flags():
   flags.DEFINE_integer("episodes", 500, "episodes, all run in one batch", lower_bound=1)
   flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)", lower_bound=0)
   flags.DEFINE_integer("seed", 100_000, "seed of the evaluation reset states and noise")
-  flags.DEFINE_enum("sampler", "", ["", "ddim", "ddpm", "euler"],
-                    "sampler (default: checkpoint's): ddim, ddpm (diffusion), euler (flow)")
+  flags.DEFINE_enum("sampler", "", ["", "ddim", "ddpm", "euler", "midpoint"],
+                    "sampler (default: checkpoint's): ddim, ddpm (diffusion), euler, midpoint "
+                    "(flow)")
   flags.DEFINE_integer("num_inference_steps", 0, "denoising (flow: Euler) steps "
                        "(0 = checkpoint's)",
                        lower_bound=0)

@@ -275,7 +275,7 @@ class DiffusionPolicy(ChunkPolicy):
 class FlowPolicy(ChunkPolicy):
   """Flow matching over action chunks (the pi0 objective, `dpjax.diffusion.flow`): the same
   denoiser regresses the velocity noise - x0 at x_t = (1 - t) x0 + t noise, and acting integrates
-  it from noise in `num_inference_steps` Euler steps. The network, conditioning and chunking are
+  it from noise in `num_inference_steps` Euler (or midpoint) steps. The network, conditioning and chunking are
   the diffusion policy's; only the objective and the sampler differ, so the two compare 1:1."""
 
   kind = "flow"

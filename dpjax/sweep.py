@@ -44,6 +44,7 @@ Samplers (dpjax.diffusion.sample):
         to clean has zero variance, clamped at 1e-20).
   euler flow-matching checkpoints (--policy=flow): n Euler steps of 1/n from t = 1, any n >= 1;
         their only spacing is 'uniform' (the header's num_train_timesteps is null).
+  midpoint  the same with the second-order midpoint rule: two denoiser calls per step.
 Refused (error, exit 1): n outside [1, T], unknown samplers or timestep spacings (a diffusion
 sampler on a flow checkpoint and the other way round), n_action that the policy's chunk cannot
 execute (n_action > horizon - n_obs + 1), and BC checkpoints.
@@ -67,8 +68,8 @@ def define_flags():
   flags.DEFINE_integer("steps", 0, "control steps per episode (0 = the env's cap)", lower_bound=0)
   flags.DEFINE_integer("seed", 100_000, "seed of the reset states and noise, shared by all points")
   flags.DEFINE_list("num_inference_steps", [], "denoising steps to sweep (default: checkpoint's)")
-  flags.DEFINE_list("samplers", [], "samplers to sweep: ddim, ddpm (diffusion), euler (flow) "
-                    "(default: checkpoint's)")
+  flags.DEFINE_list("samplers", [], "samplers to sweep: ddim, ddpm (diffusion), euler, "
+                    "midpoint (flow) (default: checkpoint's)")
   flags.DEFINE_list("n_action", [], "executed actions per replan to sweep (default: checkpoint's)")
   flags.DEFINE_list("timestep_spacings", [], "inference timestep spacings to sweep: leading, "
                     "trailing, linspace (default: checkpoint's)")

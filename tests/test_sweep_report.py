@@ -221,6 +221,8 @@ def test_flow_checkpoint_sweeps_euler_steps_past_the_diffusion_range(tmp_path):
   assert (policy.kind, policy.sampler, policy.max_inference_steps) == ("flow", "euler", None)
   assert sweep_lib.plan(policy, [], [], []) == [("euler", 2, 4, "uniform")]
   assert len(sweep_lib.plan(policy, [1, 16, 500], [], [])) == 3
+  assert sweep_lib.plan(policy, [2], ["euler", "midpoint"], []) == [
+      ("euler", 2, 4, "uniform"), ("midpoint", 2, 4, "uniform")]
   with pytest.raises(sweep_lib.SweepError, match="unknown sampler 'ddim' for a flow policy"):
     sweep_lib.plan(policy, [2], ["ddim"], [])
   with pytest.raises(sweep_lib.SweepError, match="spacing 'trailing' for a flow policy"):

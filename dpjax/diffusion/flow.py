@@ -6,8 +6,10 @@ in openpi's convention so that t grows towards noise as a diffusion timestep doe
 
 * ``x_t = (1 - t) x0 + t eps`` for continuous t in [0, 1]: t = 0 is the data, t = 1 pure noise.
 * The network regresses the velocity ``u = eps - x0`` (d x_t / d t along the path) with MSE.
-* Sampling integrates ``dx/dt = v(x, t)`` from t = 1 (x = noise) to t = 0 with n Euler steps of
-  size 1/n: ``x <- x - v(x, t) / n`` at t = 1, 1 - 1/n, ..., 1/n; one denoiser call per step.
+* Sampling integrates ``dx/dt = v(x, t)`` from t = 1 (x = noise) to t = 0 in n steps of size
+  h = 1/n at t = 1, 1 - h, ..., h: 'euler' ``x <- x - h v(x, t)`` (one denoiser call per step,
+  first order; pi0's sampler), or 'midpoint' ``x <- x - h v(x - h/2 v(x, t), t - h/2)`` (two
+  calls per step, second order: n midpoint steps cost as much as 2n Euler steps).
 
 The learned field at the optimum is E[eps - x0 | x_t], so one Euler step from t = 1 lands on the
 conditional mean E[x0] (what regression would give) and more steps follow the probability flow
@@ -29,7 +31,7 @@ from dpjax.diffusion.samplers import initial_noise
 from dpjax.diffusion.schedules import _is_int, broadcast_to_x
 
 TIME_DISTS = ("uniform", "beta")
-METHODS = ("euler",)
+METHODS = ("euler", "midpoint")
 # The range of the reference's diffusion timesteps (num_train_timesteps = 100).
 TIME_SCALE = 100.0
 # pi0 / openpi: t ~ Beta(1.5, 1) mapped to [0.001, 1]; the density grows as sqrt(t), so training
@@ -86,7 +88,7 @@ def sample(
     method: str = "euler",
     clip: float | None = None,
 ) -> jnp.ndarray:
-    """Integrates dx/dt = v(x, t) from t = 1 to t = 0 in ``num_inference_steps`` Euler steps.
+    """Integrates dx/dt = v(x, t) from t = 1 to t = 0 in ``num_inference_steps`` steps.
 
     Pure and traceable like ``dpjax.diffusion.sample``: one ``lax.scan``; the step count and
     method are Python values.
@@ -96,8 +98,8 @@ def sample(
         caller scales it for its network with ``network_time``).
       rng: a PRNG key; x_T = normal(rng, shape) when a shape is given (the only randomness).
       x_T: a shape tuple (B, ...) or the initial noise array itself.
-      num_inference_steps: n >= 1 Euler steps of size 1/n.
-      method: 'euler'.
+      num_inference_steps: n >= 1 steps of size 1/n.
+      method: 'euler' (one call of velocity_fn per step) or 'midpoint' (two).
       clip: clip the final sample to [-clip, clip] (None: no clipping).
 
     Returns:
@@ -115,9 +117,13 @@ def sample(
     times = (n - jnp.arange(n, dtype=jnp.float32)) / n
     dt = 1.0 / n
 
+    def v(x, t):
+        return velocity_fn(x, jnp.full((batch,), t, jnp.float32))
+
     def body(x, t):
-        v = velocity_fn(x, jnp.full((batch,), t, jnp.float32))
-        return (x - dt * v).astype(x.dtype), None
+        if method == "midpoint":
+            return (x - dt * v(x - 0.5 * dt * v(x, t), t - 0.5 * dt)).astype(x.dtype), None
+        return (x - dt * v(x, t)).astype(x.dtype), None
 
     x, _ = jax.lax.scan(body, x, times)
     if clip is not None:

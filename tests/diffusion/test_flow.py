@@ -47,6 +47,21 @@ def test_euler_converges_to_the_exact_flow_at_first_order():
     assert 1.7 < errors[a] / errors[b] < 2.3, errors
 
 
+def test_midpoint_converges_at_second_order():
+  z = jax.random.normal(jax.random.PRNGKey(0), (512, 3), jnp.float32)
+  exact = M[:2] + S[:2] * np.asarray(z, np.float64)[:, :2]  # the non-stiff coordinates
+  errors = {}
+  for n in (4, 8, 16):
+    x = flow.sample(lambda x, t: v_star(x, t), None, z, num_inference_steps=n, method="midpoint")
+    errors[n] = float(np.abs(np.asarray(x, np.float64)[:, :2] - exact).max())
+  # Halving the step cuts the error at least 4-fold (second order; on this field, where v* is
+  # affine in x, it measures ~8-fold)
+  for a, b in ((4, 8), (8, 16)):
+    assert errors[a] / errors[b] > 3.3, errors
+  euler = flow.sample(lambda x, t: v_star(x, t), None, z, num_inference_steps=16)
+  assert errors[8] < float(np.abs(np.asarray(euler, np.float64)[:, :2] - exact).max()) / 4
+
+
 def test_one_euler_step_from_noise_is_the_data_mean():
   """At t = 1, x_1 = eps carries no information about x0, so v*(x, 1) = x - m exactly and one
   step lands every sample on m: what MSE regression of x0 would give."""
@@ -65,6 +80,11 @@ def test_sampler_visits_the_times_from_one_down_to_one_over_n():
   flow.sample(record, jax.random.PRNGKey(0), (2, 3), num_inference_steps=n)
   jax.effects_barrier()
   np.testing.assert_allclose(times, 1 - np.arange(n) / n, rtol=0, atol=1e-7)
+  times.clear()  # midpoint: each step's start and half a step on (callbacks in either order)
+  flow.sample(record, jax.random.PRNGKey(0), (2, 3), num_inference_steps=n, method="midpoint")
+  jax.effects_barrier()
+  np.testing.assert_allclose(sorted(times, reverse=True), 1 - np.arange(2 * n) / (2 * n),
+                             rtol=0, atol=1e-7)
 
 
 def test_shape_argument_draws_the_noise_from_the_key():
