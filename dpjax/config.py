@@ -28,7 +28,7 @@ class TrainConfig:
                                     # (with --seeds: lr_<lr>_seed_<s>); () = just --lr
   # --- policy --------------------------------------------------------------------------------
   policy: str = "diffusion"         # "diffusion" | "flow" (flow matching, pi0's objective,
-                                    # Euler sampling) | "bc" (MSE regression; all one trunk)
+                                    # ODE sampling) | "bc" (MSE regression; all one trunk)
   obs_keys: tuple = ("keypoints",)  # observation entries concatenated as the condition
   n_obs: int = 2                    # observation steps per prediction (reference To = 2)
   n_action: int = 8                 # executed actions per prediction (reference Ta = 8)
@@ -67,7 +67,7 @@ class TrainConfig:
   sampler: str = ""                 # inference sampler: "ddim" | "ddpm" (diffusion), "euler" |
                                     # "midpoint" (flow; 2 calls a step); "" = the policy's first
                                     # (ddim, euler)
-  num_inference_steps: int = 10     # denoising (flow: Euler) steps at inference (reference
+  num_inference_steps: int = 10     # denoising (flow: ODE) steps at inference (reference
                                     # DDIM 10)
   flow_time_dist: str = "uniform"   # flow training times t in [0, 1]: "uniform" | "beta" (pi0's
                                     # 0.001 + 0.999 Beta(1.5, 1), more weight near the noise)
@@ -196,7 +196,8 @@ def check_sampling(cfg) -> None:
     if getattr(cfg, name) != default:
       raise ValueError(f"--{name}={getattr(cfg, name)} is a diffusion setting that --policy=flow "
                        f"would ignore (flow matching has no noise schedule; it takes "
-                       f"--num_inference_steps Euler steps and --flow_time_dist)")
+                       f"--num_inference_steps steps of --sampler=euler|midpoint and "
+                       f"--flow_time_dist)")
 
 
 # (field, least value) of the integer loop settings; 0 means "off" where the field says so.

@@ -275,12 +275,13 @@ class DiffusionPolicy(ChunkPolicy):
 class FlowPolicy(ChunkPolicy):
   """Flow matching over action chunks (the pi0 objective, `dpjax.diffusion.flow`): the same
   denoiser regresses the velocity noise - x0 at x_t = (1 - t) x0 + t noise, and acting integrates
-  it from noise in `num_inference_steps` Euler (or midpoint) steps. The network, conditioning and chunking are
-  the diffusion policy's; only the objective and the sampler differ, so the two compare 1:1."""
+  it from noise in `num_inference_steps` Euler (or midpoint) steps. The network, conditioning and
+  chunking are the diffusion policy's; only the objective and the sampler differ, so the two
+  compare 1:1."""
 
   kind = "flow"
   SAMPLERS = diffusion.flow.METHODS
-  TIMESTEP_SPACINGS = ("uniform",)          # Euler steps of 1/n from t = 1
+  TIMESTEP_SPACINGS = ("uniform",)          # steps of 1/n from t = 1
   max_inference_steps = None                # continuous time: any number of steps
   eta = 0.0                                 # deterministic given the initial noise
   timestep_spacing = "uniform"
@@ -302,10 +303,10 @@ class FlowPolicy(ChunkPolicy):
 
   def with_sampler(self, sampler: str, num_inference_steps: int, eta: float = 0.0,
                    timestep_spacing: str | None = None):
-    """The same trained policy with another number of Euler steps (`eta` and a 'uniform'
+    """The same trained policy with another sampler or number of steps (`eta` 0 and a 'uniform'
     spacing are accepted for the diffusion policy's signature; nothing else is)."""
     if eta:
-      raise ValueError(f"eta={eta}: a flow policy's Euler sampler is deterministic")
+      raise ValueError(f"eta={eta}: a flow policy's samplers are deterministic")
     if timestep_spacing not in (None, *self.TIMESTEP_SPACINGS):
       raise ValueError(f"timestep spacing {timestep_spacing!r}: a flow policy steps uniformly")
     return FlowPolicy(self.net, self.normalizer, self.chunk, self.action_dim, num_inference_steps,
