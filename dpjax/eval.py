@@ -32,7 +32,7 @@ def define_flags():
   flags.DEFINE_enum("sampler", "", ["", "ddim", "ddpm", "euler", "midpoint"],
                     "sampler (default: checkpoint's): ddim, ddpm (diffusion), euler, midpoint "
                     "(flow)")
-  flags.DEFINE_integer("num_inference_steps", 0, "denoising (flow: Euler) steps "
+  flags.DEFINE_integer("num_inference_steps", 0, "denoising (flow: ODE) steps "
                        "(0 = checkpoint's)",
                        lower_bound=0)
   flags.DEFINE_enum("timestep_spacing", "", ["", "leading", "trailing", "linspace"],

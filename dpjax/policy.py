@@ -159,6 +159,25 @@ class ChunkPolicy:
     """uint8 [N, H, W, 3] -> [N, F] evaluation-mode (centre-crop) features."""
     return self.encoder.apply({"params": params["encoder"]}, images, train=False)
 
+  def _split_crop_key(self, key):
+    """(key, crop key): only image policies split one off, so low-dim runs replay as before."""
+    if not self.image_keys:
+      return key, None
+    return tuple(jax.random.split(key))
+
+  def _noised_regression_loss(self, params, batch, key, corrupt):
+    """MSE of the network's output at a corrupted action chunk: the loss of diffusion and flow
+    matching, which differ only in `corrupt(x0, noise, key_t) -> (x_t, network timestep,
+    target)`. One key order for both: crop (image policies), then noise, timestep, dropout."""
+    key, key_crop = self._split_crop_key(key)
+    key_noise, key_t, key_drop = jax.random.split(key, 3)
+    x0 = batch["action"]
+    noise = jax.random.normal(key_noise, x0.shape, x0.dtype)
+    x_t, t, target = corrupt(x0, noise, key_t)
+    cond = self.batch_condition(params, batch, train=True, key=key_crop)
+    pred = self.apply_net(params, x_t, t, cond, train=True, key=key_drop)
+    return jnp.mean(jnp.square(pred.astype(jnp.float32) - target))
+
   # --- acting -------------------------------------------------------------------------------
   def actions_from_obs(self, params, obs_history: jax.Array, key, images=None) -> jax.Array:
     """Raw observation history [B, n_obs, D] (+ image histories) -> raw actions to execute."""
@@ -248,18 +267,12 @@ class DiffusionPolicy(ChunkPolicy):
 
   def loss(self, params, batch, key):
     """Denoising loss on one batch of normalised windows {'obs': [B,n_obs,D], 'action': [B,H,Da]}."""
-    key_crop = None
-    if self.image_keys:  # only image policies split off a crop key: low-dim runs replay as before
-      key, key_crop = jax.random.split(key)
-    key_noise, key_t, key_drop = jax.random.split(key, 3)
-    x0 = batch["action"]
-    noise = jax.random.normal(key_noise, x0.shape, x0.dtype)
-    t = jax.random.randint(key_t, (x0.shape[0],), 0, self.schedule.num_train_timesteps)
-    x_t = diffusion.add_noise(self.schedule, x0, noise, t)
-    cond = self.batch_condition(params, batch, train=True, key=key_crop)
-    pred = self.apply_net(params, x_t, t, cond, train=True, key=key_drop)
-    target = diffusion.training_target(self.schedule, x0, noise, t)
-    return jnp.mean(jnp.square(pred.astype(jnp.float32) - target))
+    def corrupt(x0, noise, key_t):
+      t = jax.random.randint(key_t, (x0.shape[0],), 0, self.schedule.num_train_timesteps)
+      return (diffusion.add_noise(self.schedule, x0, noise, t), t,
+              diffusion.training_target(self.schedule, x0, noise, t))
+
+    return self._noised_regression_loss(params, batch, key, corrupt)
 
   def predict_chunk(self, params, cond, key):
     shape = (cond.shape[0], self.chunk.horizon, self.action_dim)
@@ -314,19 +327,12 @@ class FlowPolicy(ChunkPolicy):
 
   def loss(self, params, batch, key):
     """Velocity MSE on one batch of normalised windows {'obs': [B,n_obs,D], 'action': [B,H,Da]}."""
-    key_crop = None
-    if self.image_keys:
-      key, key_crop = jax.random.split(key)
-    key_noise, key_t, key_drop = jax.random.split(key, 3)
-    x0 = batch["action"]
-    noise = jax.random.normal(key_noise, x0.shape, x0.dtype)
-    t = diffusion.flow.sample_time(key_t, x0.shape[0], self.time_dist)
-    x_t = diffusion.flow.interpolate(x0, noise, t)
-    cond = self.batch_condition(params, batch, train=True, key=key_crop)
-    pred = self.apply_net(params, x_t, diffusion.flow.network_time(t), cond, train=True,
-                          key=key_drop)
-    target = diffusion.flow.velocity_target(x0, noise)
-    return jnp.mean(jnp.square(pred.astype(jnp.float32) - target))
+    def corrupt(x0, noise, key_t):
+      t = diffusion.flow.sample_time(key_t, x0.shape[0], self.time_dist)
+      return (diffusion.flow.interpolate(x0, noise, t), diffusion.flow.network_time(t),
+              diffusion.flow.velocity_target(x0, noise))
+
+    return self._noised_regression_loss(params, batch, key, corrupt)
 
   def predict_chunk(self, params, cond, key):
     shape = (cond.shape[0], self.chunk.horizon, self.action_dim)
@@ -353,9 +359,7 @@ class BCPolicy(ChunkPolicy):
     return self.apply_net(params, x, t, cond, train=train, key=key).astype(jnp.float32)
 
   def loss(self, params, batch, key):
-    key_crop = None
-    if self.image_keys:
-      key, key_crop = jax.random.split(key)
+    key, key_crop = self._split_crop_key(key)
     cond = self.batch_condition(params, batch, train=True, key=key_crop)
     pred = self._regress(params, cond, train=True, key=key)
     return jnp.mean(jnp.square(pred - batch["action"]))

@@ -385,7 +385,8 @@ def shows_spacing(sweep: dict) -> bool:
   """Whether a sweep's report names timestep spacings: only where a point's is not 'leading' (or
   'uniform', a flow policy's only one), so a sweep of the reference spacing alone reads as it did
   before spacings were swept."""
-  return any(_spacing(p) not in ("leading", "uniform") for p in sweep.get("points", []))
+  from dpjax.sweep import DEFAULT_SPACINGS
+  return any(_spacing(p) not in DEFAULT_SPACINGS for p in sweep.get("points", []))
 
 
 def _spacing_order(spacing: str) -> tuple:

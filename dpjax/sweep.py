@@ -82,8 +82,9 @@ class SweepError(ValueError):
   """A sweep that cannot run as asked (bad settings, or an OUT written for another sweep)."""
 
 
-# The reference's DDIM spacing and flow matching's only one: not worth a column or a log word.
-_DEFAULT_SPACINGS = frozenset({"leading", "uniform"})
+# The reference's DDIM spacing and flow matching's only one: not worth a column or a log word
+# (in this module's logs and tables and in dpjax.report's).
+DEFAULT_SPACINGS = frozenset({"leading", "uniform"})
 
 
 def point_key(p: dict) -> tuple:
@@ -106,10 +107,11 @@ def plan(policy, steps, samplers, n_actions, spacings=()) -> list[tuple[str, int
   n_actions = [int(n) for n in (n_actions or [policy.chunk.n_action])]
   spacings = list(spacings or [policy.timestep_spacing])
   for s in steps:
-    if s < 1 or (total is not None and s > total):
+    if total is not None and not 1 <= s <= total:
       raise SweepError(f"num_inference_steps={s} is not in [1, num_train_timesteps={total}] "
-                       f"of this checkpoint" if total is not None else
-                       f"num_inference_steps={s} must be >= 1")
+                       f"of this checkpoint")
+    if total is None and s < 1:
+      raise SweepError(f"num_inference_steps={s} must be >= 1")
   for m in samplers:
     if m not in policy.SAMPLERS:
       raise SweepError(f"unknown sampler {m!r} for a {policy.kind} policy; use one of "
@@ -198,7 +200,7 @@ def sweep(checkpoint: str, env, episodes: int, steps, samplers, n_actions, seed:
   for sampler, k, n, spacing in points:
     # The spacing is named only where it is not the sampler's default (log lines read as before).
     name = f"{sampler} steps={k} n_action={n}" + (
-        f" spacing={spacing}" if spacing not in _DEFAULT_SPACINGS else "")
+        f" spacing={spacing}" if spacing not in DEFAULT_SPACINGS else "")
     if (sampler, k, n, spacing) in have:
       log(f"skip {name}: already in {path}")
       continue
@@ -224,7 +226,7 @@ def format_table(points: list[dict]) -> str:
   """A Markdown table, one row per point (a spacing column where any point is not 'leading')."""
   spacings = {point_key(p)[3] for p in points}
   cols = [("sampler", "sampler"), ("num_inference_steps", "steps"), ("n_action", "n_action")]
-  if spacings - _DEFAULT_SPACINGS:
+  if spacings - DEFAULT_SPACINGS:
     cols.append(("timestep_spacing", "spacing"))
   cols += [("success_rate", "success"), ("mean_max_coverage", "mean max coverage"),
            ("mean_score", "mean max score"), ("smoothness", "smoothness"),

@@ -1,4 +1,4 @@
-"""Flow matching: the straight-path (rectified-flow) objective and its Euler sampler.
+"""Flow matching: the straight-path (rectified-flow) objective and its ODE samplers.
 
 The alternative to DDPM that flow-based policies (pi0, Black et al. 2024; Lipman et al. 2023,
 "Flow Matching for Generative Modeling"; Liu et al. 2023, "Flow Straight and Fast") train with,
