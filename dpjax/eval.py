@@ -2,8 +2,9 @@
 
     python -m dpjax.eval --checkpoint=runs/pusht --env=pusht --episodes=500
 
-Physics, observation history, policy (DDIM or DDPM, receding horizon) and metrics run inside one
-`lax.scan` (dpjax.rollout); the host sees only the final per-episode metrics. Writes
+Physics, observation history, policy (DDIM or DDPM; receding horizon, or ACT's temporal
+ensembling with --temporal_ensemble=M) and metrics run inside one `lax.scan` (dpjax.rollout);
+the host sees only the final per-episode metrics. Writes
 `eval.json` (summary + per-episode results + timings), `rollouts.png` (an image strip of a few
 episodes) and, with --videos=N, `videos/episode_000.mp4`... (the first N episodes, one frame per
 control step, rendered from the states the evaluation kept) to --out (default: CHECKPOINT/eval).
@@ -39,6 +40,10 @@ def define_flags():
                     "inference timestep spacing (default: checkpoint's); trailing starts at T-1")
   flags.DEFINE_integer("n_action", 0, "executed actions per replan (0 = checkpoint's)",
                        lower_bound=0)
+  flags.DEFINE_float("temporal_ensemble", None, "ACT's temporal ensembling with this "
+                     "coefficient m (ACT and LeRobot: 0.01): plan a chunk every control step "
+                     "and execute the exp(-m i)-weighted mean of all plans of the step (i = 0 "
+                     "the oldest); replaces --n_action's receding horizon (default: off)")
   flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
   flags.DEFINE_string("out", "", "output directory (default: CHECKPOINT/eval)")
   flags.DEFINE_integer("strip_episodes", 4, "episodes shown in rollouts.png (0 = none)",
@@ -313,9 +318,14 @@ def _main():
     overrides["num_inference_steps"] = FLAGS.num_inference_steps
   if FLAGS.timestep_spacing:
     overrides["timestep_spacing"] = FLAGS.timestep_spacing
+  if FLAGS.temporal_ensemble is not None and FLAGS.n_action:
+    raise ValueError(f"--n_action={FLAGS.n_action} with --temporal_ensemble: temporal "
+                     "ensembling plans every control step and averages whole chunks, so no "
+                     "n_action applies; pass one of the two")
   policy, params, meta = policy_lib.load(FLAGS.checkpoint, use_ema=not FLAGS.no_ema, **overrides)
   if FLAGS.n_action:
     policy = policy_lib.with_n_action(policy, FLAGS.n_action)
+  policy = policy_lib.with_temporal_ensemble(policy, FLAGS.temporal_ensemble)
   env_name = FLAGS.env or meta.get("dataset_meta", {}).get("env") or meta["config"]["eval_env"]
   if not env_name:
     raise ValueError("cannot tell which env to use: pass --env")
@@ -339,7 +349,9 @@ def _main():
                  policy=policy.kind, sampler=getattr(policy, "sampler", None),
                  num_inference_steps=getattr(policy, "num_inference_steps", None),
                  timestep_spacing=getattr(policy, "timestep_spacing", None),
-                 n_action=policy.chunk.n_action, compile_s=ev.compile_s, run_s=elapsed,
+                 # ensembling executes one action per plan
+                 n_action=1 if policy.temporal_ensemble is not None else policy.chunk.n_action,
+                 temporal_ensemble=policy.temporal_ensemble, compile_s=ev.compile_s, run_s=elapsed,
                  device=str(jax.devices()[0].device_kind), seed=FLAGS.seed)
   per_episode = {k: np.asarray(v).tolist() for k, v in result.items()
                  if k not in ("trajectory", "kept_states", "kept_final")}
@@ -347,8 +359,9 @@ def _main():
     modes = env.rollout_modes(result)
     per_episode["mode"] = modes.pop("mode")
     summary.update(modes)
+  from dpjax import runinfo
   with open(os.path.join(out, "eval.json"), "w") as f:
-    json.dump({"summary": summary, "episodes": per_episode}, f)
+    json.dump({"summary": summary, "episodes": per_episode, "runinfo": runinfo.runinfo()}, f)
   if strip:
     img = rollout_strip(env, result["kept_states"][:, :strip], result["length"][:strip])
     media.write_png(os.path.join(out, "rollouts.png"), img)
@@ -364,7 +377,9 @@ def _main():
 
 def format_table(rows: list[dict]) -> str:
   """A Markdown table of evaluation summaries (the report every result ends with)."""
-  cols = [("policy", "policy"), ("n_episodes", "episodes"), ("mean_score", "mean max score"), ("mean_max_coverage", "mean max coverage"),
+  rows = [dict(r, ensemble=r["temporal_ensemble"]) if r.get("temporal_ensemble") is not None
+          else r for r in rows]
+  cols = [("policy", "policy"), ("ensemble", "ensemble m"), ("n_episodes", "episodes"), ("mean_score", "mean max score"), ("mean_max_coverage", "mean max coverage"),
           ("mean_max_p1", "p1"), ("mean_max_p2", "p2"),
           ("success_rate", "success"), ("mean_length", "mean length"),
           ("smoothness", "smoothness"), ("jerk", "jerk"), ("latency_ms", "chunk ms"),

@@ -98,9 +98,14 @@ def run(log=print) -> list[dict] | None:
 
   # ------------------------------------------------------------------ 4. report
   table = eval_lib.format_table(rows)
+  from dpjax import runinfo
+  info = runinfo.runinfo()
   with open(os.path.join(root, "report.md"), "w") as f:
     f.write(f"# {_ENV.value}: {len(rows)} policies, {_EVAL_EPISODES.value} episodes each\n\n")
-    f.write(table + "\n")
+    f.write(table + "\n\n")
+    # a seed reproduces these numbers on this stack (dpjax.runinfo: other CPUs round differently)
+    f.write(f"Computed on {info['device']} ({info['cpu']}), Python {info['python']}, "
+            + ", ".join(f"{k} {v}" for k, v in info["packages"].items() if v) + ".\n")
   with open(os.path.join(root, "report.json"), "w") as f:
     json.dump(rows, f, indent=1)
   log("[4/4] report (" + os.path.join(root, "report.md") + f"), total {time.time() - t_start:.0f}s")

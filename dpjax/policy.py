@@ -7,7 +7,9 @@ Every policy is used the same way by `dpjax.rollout` (so collection and evaluati
 
 Learned policies read only `env_state.obs`; experts may read the privileged state too. The policy
 state holds the observation history and the not-yet-executed part of the last action chunk, so
-receding-horizon replanning (every `n_action` steps) happens inside the rollout's scan.
+receding-horizon replanning (every `n_action` steps) happens inside the rollout's scan; with
+temporal ensembling (`with_temporal_ensemble`) a chunk is planned every step instead, and the
+state holds the running weighted sums of the overlapping plans.
 
 Image-conditioned policies (an image key such as 'image' among `obs_keys`) encode each of the
 last n_obs frames with one shared `ImageEncoder` (random crop when training, centre crop
@@ -76,6 +78,15 @@ class PolicyState:
   actions: jax.Array       # [B, n_action, Da] raw actions of the current chunk
   t: jax.Array             # int32 scalar: control steps since reset (same for the whole batch)
   images: Any = None       # image key -> uint8 [B, n_obs, H, W, 3] history (image policies)
+  ensemble: Any = None     # EnsembleState with temporal ensembling, else None
+
+
+@flax.struct.dataclass
+class EnsembleState:
+  """Temporal ensembling's running sums over the next K = horizon - n_obs + 1 steps."""
+  total: jax.Array         # [B, K, Da] weighted sum of the raw actions predicted for each step
+  weight: jax.Array        # [K] sum of those weights
+  count: jax.Array         # [K] predictions made so far of each step
 
 
 class ChunkPolicy:
@@ -96,6 +107,8 @@ class ChunkPolicy:
     self.encoder = encoder        # ImageEncoder shared by all image keys, or None
     self.image_size = int(image_size)  # side of the (uncropped) frames the encoder is fed
     self.image_keys = image_keys(chunk.obs_keys)
+    # ACT's temporal ensembling coefficient m (None: off, receding horizon); with_temporal_ensemble
+    self.temporal_ensemble = None
     self.lowdim_keys = lowdim_keys(chunk.obs_keys)
     if self.image_keys and encoder is None:
       raise ValueError(f"image keys {self.image_keys} need an image encoder")
@@ -179,15 +192,22 @@ class ChunkPolicy:
     return jnp.mean(jnp.square(pred.astype(jnp.float32) - target))
 
   # --- acting -------------------------------------------------------------------------------
-  def actions_from_obs(self, params, obs_history: jax.Array, key, images=None) -> jax.Array:
-    """Raw observation history [B, n_obs, D] (+ image histories) -> raw actions to execute."""
+  def actions_from_obs(self, params, obs_history: jax.Array, key, images=None,
+                       n: int | None = None) -> jax.Array:
+    """Raw observation history [B, n_obs, D] (+ image histories) -> the next `n` raw actions
+    (default n_action: those to execute)."""
     obs_norm = self.normalizer.normalize("obs", obs_history)
     if self.image_keys and images is None:
       raise ValueError(f"this policy is conditioned on images {self.image_keys}; pass images")
     chunk = self.predict_chunk(params, self.condition(obs_norm, params, images), key)
     start = self.chunk.n_obs - 1  # the reference executes from the current observation step on
-    chunk = chunk[:, start:start + self.chunk.n_action]
+    chunk = chunk[:, start:start + (self.chunk.n_action if n is None else n)]
     return self.normalizer.unnormalize("action", chunk)
+
+  @property
+  def future_length(self) -> int:
+    """Actions a chunk holds from the current observation step on: horizon - n_obs + 1."""
+    return self.chunk.horizon - self.chunk.n_obs + 1
 
   def _frames(self, env_state) -> dict[str, jax.Array] | None:
     if not self.image_keys:
@@ -204,10 +224,16 @@ class ChunkPolicy:
     frames = self._frames(env_state)
     images = None if frames is None else jax.tree.map(
         lambda f: jnp.repeat(f[:, None], self.chunk.n_obs, axis=1), frames)
+    ensemble = None
+    if self.temporal_ensemble is not None:
+      k = self.future_length
+      ensemble = EnsembleState(total=jnp.zeros((batch, k, self.action_dim), jnp.float32),
+                               weight=jnp.zeros((k,), jnp.float32),
+                               count=jnp.zeros((k,), jnp.float32))
     return PolicyState(
         obs_history=jnp.repeat(obs[:, None], self.chunk.n_obs, axis=1),
         actions=jnp.zeros((batch, self.chunk.n_action, self.action_dim), jnp.float32),
-        t=jnp.zeros((), jnp.int32), images=images)
+        t=jnp.zeros((), jnp.int32), images=images, ensemble=ensemble)
 
   def act(self, params, pstate: PolicyState, env_state, key):
     n_obs = self.chunk.n_obs
@@ -220,12 +246,36 @@ class ChunkPolicy:
     history = push(pstate.obs_history, obs_vector(env_state.obs, self.lowdim_keys))
     frames = self._frames(env_state)
     images = None if frames is None else jax.tree.map(push, pstate.images, frames)
+    if self.temporal_ensemble is not None:
+      ensemble, action = self._ensemble_step(
+          pstate.ensemble, self.actions_from_obs(params, history, key, images,
+                                                 self.future_length))
+      return pstate.replace(obs_history=history, t=pstate.t + 1, images=images,
+                            ensemble=ensemble), action
     slot = pstate.t % self.chunk.n_action
     actions = jax.lax.cond(slot == 0, lambda: self.actions_from_obs(params, history, key, images),
                            lambda: pstate.actions)
     action = actions[:, slot]
     return PolicyState(obs_history=history, actions=actions, t=pstate.t + 1,
                        images=images), action
+
+  def _ensemble_step(self, ens: "EnsembleState", chunk: jax.Array):
+    """ACT's temporal ensembling, kept as running sums: the chunk planned now ([B, K, Da], for
+    steps t .. t+K-1) joins every earlier chunk's prediction of those steps with weight
+    exp(-m * i), i = how many predictions of that step came before it (so the oldest has weight
+    1: m > 0 favours older plans, m < 0 newer ones, m = 0 averages); the action executed is the
+    weighted mean for step t, and the sums shift one step on. The weights depend only on the
+    step, the same for every episode of the batch."""
+    m = jnp.float32(self.temporal_ensemble)
+    w = jnp.exp(-m * ens.count)
+    total = ens.total + w[None, :, None] * chunk
+    weight = ens.weight + w
+    action = total[:, 0] / weight[0]
+    def shift(x, axis):  # on to step t + 1: drop step t, an empty slot for step t + K
+      x = jnp.moveaxis(x, axis, 0)
+      return jnp.moveaxis(jnp.concatenate([x[1:], jnp.zeros_like(x[:1])]), 0, axis)
+    return EnsembleState(total=shift(total, 1), weight=shift(weight, 0),
+                         count=shift(ens.count + 1.0, 0)), action
 
 
 class DiffusionPolicy(ChunkPolicy):
@@ -469,4 +519,26 @@ def with_n_action(policy: ChunkPolicy, n_action: int) -> ChunkPolicy:
   import copy
   new = copy.copy(policy)
   new.chunk = dataclasses.replace(policy.chunk, n_action=int(n_action))
+  return new
+
+
+def with_temporal_ensemble(policy: ChunkPolicy, coef: float | None) -> ChunkPolicy:
+  """The same trained policy with ACT's temporal ensembling (Zhao et al. 2023, who use 0.01;
+  LeRobot's `temporal_ensemble_coeff`): a chunk is planned at EVERY control step and the action
+  executed is the exp(-coef * i)-weighted mean of all the chunks' predictions of that step
+  (i = 0 the oldest), over each chunk's horizon - n_obs + 1 actions from its current step on.
+  n_action plays no part. None turns it off (receding horizon)."""
+  import copy
+  import math
+  if coef is not None and not math.isfinite(float(coef)):
+    raise ValueError(f"temporal ensembling coefficient must be a finite number, got {coef}")
+  # The newest of K plans weighs exp(-coef * (K - 1)): past float32's range for a very negative
+  # coefficient, where the newest plan alone counts anyway (n_action=1 does that).
+  if coef is not None and -float(coef) * (policy.future_length - 1) > 80.0:
+    raise ValueError(f"temporal ensembling coefficient {coef} overflows float32 weights over "
+                     f"{policy.future_length} plans; use a coefficient >= "
+                     f"{-80.0 / max(policy.future_length - 1, 1):.3g} (or --n_action=1 for the "
+                     f"newest plan alone)")
+  new = copy.copy(policy)
+  new.temporal_ensemble = None if coef is None else float(coef)
   return new

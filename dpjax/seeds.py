@@ -124,7 +124,7 @@ def _train_seeds(cfg, log, stop_at):
   import jax.numpy as jnp
   import numpy as np
 
-  from dpjax import checkpoint, optim, policy as policy_lib, state as state_lib
+  from dpjax import checkpoint, optim, policy as policy_lib, runinfo, state as state_lib
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
   from dpjax.train import (TrainingError, _MetricsWriter, _StopRequest, at_eval_step,
@@ -207,7 +207,7 @@ def _train_seeds(cfg, log, stop_at):
                                       resume_step)[1] for r in runs]
     state = jax.tree.map(lambda *xs: jnp.stack(xs), *parts)
     log(f"resumed {_runs(len(runs))} from {cfg.workdir} at step {resume_step}")
-  trained_with = dict(trained_with_seeds=list(by_seed),
+  trained_with = dict(trained_with_seeds=list(by_seed), runinfo=runinfo.runinfo(),
                       **({"trained_with_lrs": [float(x) for x in cfg.lrs]} if cfg.lrs else {}))
   metas = [dict(config=r.to_dict(), normalizer=n.to_dict(), obs_dim=int(obs_dim),
                 action_dim=int(action_dim), n_params=n_params,

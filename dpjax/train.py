@@ -143,7 +143,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
   import numpy as np
   from jax.sharding import NamedSharding, PartitionSpec as P
 
-  from dpjax import checkpoint, optim, policy as policy_lib, state as state_lib
+  from dpjax import checkpoint, optim, policy as policy_lib, runinfo, state as state_lib
   from dpjax import step as step_lib
   from dpjax.data.normalize import Normalizer
 
@@ -238,7 +238,7 @@ def _train(cfg: config_lib.TrainConfig, log, stop_at: int | None) -> dict[str, A
               action_dim=int(action_dim), n_params=n_params, dataset=os.path.abspath(cfg.dataset),
               dataset_meta={k: v for k, v in store.meta.items() if k != "per_episode"},
               n_train_episodes=int(len(train_eps)), n_val_episodes=int(len(val_eps)),
-              data_fingerprint=td.fingerprint)
+              data_fingerprint=td.fingerprint, runinfo=runinfo.runinfo())
   # ============================================================================ step
   train_step = step_lib.make_train_step(policy, tx, ema_cfg, lr_fn, cfg.batch_size, cfg.n_obs,
                                         cfg.horizon, batch_sharding)

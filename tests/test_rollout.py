@@ -151,6 +151,82 @@ def test_chunk_policy_executes_receding_horizon_from_the_current_observation():
     np.testing.assert_allclose(actions[t], 100.0 * xs[plan_t] + k, rtol=1e-6)
 
 
+def _ensemble_probe(n_action=3, coef=0.01):
+  """A chunk policy on LineEnv whose plan is a nonlinear function of the newest observation and
+  the chunk index, wrapped in temporal ensembling."""
+  from dpjax.data.normalize import Normalizer
+  from dpjax.policy import ChunkConfig, ChunkPolicy, with_temporal_ensemble
+
+  class Probe(ChunkPolicy):
+    def predict_chunk(self, params, cond, key):
+      newest = cond[:, -1:]
+      return (0.7 * jnp.sin(3.0 * newest + jnp.arange(6.0)[None, :]) + 0.3)[..., None]
+
+  ident = Normalizer.fit({"obs": np.zeros((2, 1)), "action": np.zeros((2, 1))},
+                         {"obs": "identity", "action": "identity"})
+  cfg = ChunkConfig(obs_keys=("x",), n_obs=2, n_action=n_action, horizon=6)
+  return with_temporal_ensemble(Probe(None, ident, cfg, action_dim=1), coef)
+
+
+def _act_reference(x0, coef, n_steps, k=5):
+  """ACT's temporal ensembling as its authors wrote it, in float64: a table of every plan's
+  actions by the step they are for; at step t the plans made at t-k+1 .. t are weighted
+  exp(-coef * arange(n)) from the oldest, normalised."""
+  plans = np.zeros((n_steps, n_steps + k))
+  x, actions = float(x0), []
+  for t in range(n_steps):
+    plans[t, t:t + k] = 0.7 * np.sin(3.0 * x + np.arange(1, 6)) + 0.3  # chunk[1:6] from step t
+    rows = plans[max(0, t - k + 1):t + 1, t]
+    w = np.exp(-coef * np.arange(len(rows)))
+    actions.append(float(np.sum(w / w.sum() * rows)))
+    x += actions[-1]
+  return np.asarray(actions)
+
+
+def test_temporal_ensemble_matches_act_weighted_mean_of_overlapping_plans():
+  """Every step plans a chunk; the executed action is ACT's weighted mean over the last
+  horizon - n_obs + 1 plans of that step, fed back through the env (so an error compounds).
+  Checked per episode against a float64 re-implementation, for ACT's coefficient, a strong one,
+  zero (a plain mean) and a negative one (newer plans weigh more)."""
+  from dpjax import rollout
+  env, n = LineEnv(), 11
+  starts = jnp.asarray([[0.0], [0.4], [-1.3]])
+  for coef in (0.01, 0.5, 0.0, -0.3):
+    pol = _ensemble_probe(coef=coef)
+    res = jax.jit(lambda: rollout.rollout(env, pol, None, jax.random.PRNGKey(0), 3, n_steps=n,
+                                          record=True, init_states=starts))()
+    got = np.asarray(res["trajectory"]["action"][:, :, 0])
+    for i, x0 in enumerate(np.asarray(starts[:, 0])):
+      np.testing.assert_allclose(got[:, i], _act_reference(x0, coef, n), rtol=2e-5, atol=2e-6,
+                                 err_msg=f"coef={coef}, episode {i}")
+
+
+def test_temporal_ensemble_limits():
+  """A huge coefficient executes the first plan open loop for its 5 actions (only the oldest
+  plan counts); n_action plays no part in ensembling; a non-finite coefficient, or one so negative
+  that the weights overflow, is refused."""
+  import pytest
+  from dpjax import rollout
+  from dpjax.policy import with_temporal_ensemble
+  env = LineEnv()
+  run = lambda pol: np.asarray(jax.jit(lambda: rollout.rollout(
+      env, pol, None, jax.random.PRNGKey(0), 1, n_steps=9, record=True))()[
+          "trajectory"]["action"][:, 0, 0])
+  oldest = run(_ensemble_probe(coef=80.0))
+  np.testing.assert_allclose(oldest[:5], 0.7 * np.sin(np.arange(1, 6)) + 0.3, rtol=1e-6)
+  np.testing.assert_array_equal(run(_ensemble_probe(n_action=1)), run(_ensemble_probe(n_action=5)))
+  # Off again: the receding horizon's actions (replanned every n_action = 3 steps).
+  plain = run(with_temporal_ensemble(_ensemble_probe(coef=0.5), None))
+  np.testing.assert_allclose(plain[:3], 0.7 * np.sin(np.arange(1, 4)) + 0.3, rtol=1e-6)
+  assert not np.allclose(plain, run(_ensemble_probe(coef=0.5)))
+  with pytest.raises(ValueError, match="finite"):
+    with_temporal_ensemble(_ensemble_probe(), float("nan"))
+  # 5 plans: the newest weighs exp(20 * 4) at -20, still a float32; exp(21 * 4) is refused.
+  assert np.all(np.isfinite(run(_ensemble_probe(coef=-20.0))))
+  with pytest.raises(ValueError, match="overflows float32 weights over 5 plans"):
+    with_temporal_ensemble(_ensemble_probe(), -21.0)
+
+
 def rollout_with(env, policy):
   from dpjax import rollout
   return rollout.rollout(env, policy, None, jax.random.PRNGKey(0), 1, n_steps=9, record=True)

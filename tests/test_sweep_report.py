@@ -347,27 +347,34 @@ LAUNCH = ("import sys; sys.path.insert(0, 'tests'); import test_sweep_report as 
 def test_eval_cli_reports_chunk_latency(ckpt, tmp_path):
   r = subprocess.run([sys.executable, "-c", LAUNCH, "dpjax.eval", f"--checkpoint={ckpt}",
                       "--episodes=4", "--strip_episodes=0", "--latency_iters=2",
-                      "--timestep_spacing=trailing", f"--out={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=300,
+                      "--timestep_spacing=trailing", "--temporal_ensemble=0.01",
+                      f"--out={tmp_path}"], cwd=ROOT, capture_output=True, text=True, timeout=300,
                      env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"))
   assert r.returncode == 0, r.stderr[-3000:]
   with open(tmp_path / "eval.json") as f:
     summary = json.load(f)["summary"]
   assert summary["env"] == TOY and summary["n_episodes"] == 4
-  # The policy info: the checkpoint's sampler and steps, the spacing the flag chose.
+  # The policy info: the checkpoint's sampler and steps, the spacing the flag chose, and
+  # ensembling's coefficient with its one executed action per plan.
   assert (summary["sampler"], summary["num_inference_steps"], summary["timestep_spacing"]) == (
       "ddim", 2, "trailing")
+  assert (summary["temporal_ensemble"], summary["n_action"]) == (0.01, 1)
   assert math.isfinite(summary["latency_ms"]) and 0 < summary["latency_ms"] < 10_000
-  assert "chunk ms" in r.stdout
+  assert "chunk ms" in r.stdout and "| ensemble m |" in r.stdout
 
 
-def test_eval_cli_refuses_videos_it_cannot_write_before_evaluating(ckpt, tmp_path):
-  """--videos where the env has no renderer (the toy), where PyAV is missing, or at an odd size:
-  one error line, exit status 1, before the evaluation runs (no eval.json)."""
+def test_eval_cli_refuses_settings_it_cannot_run_before_evaluating(ckpt, tmp_path):
+  """--videos where the env has no renderer (the toy), where PyAV is missing, or at an odd size;
+  temporal ensembling with --n_action or a non-finite coefficient: one error line, exit status
+  1, before the evaluation runs (no eval.json)."""
   import re
   cases = (("", ["--videos=1"], r"env '_sweep_toy' has no renderer"),
            ("sys.modules['av'] = None; ", ["--videos=1"],
             r"--videos needs PyAV: pip install 'dpjax\[video\]'"),
-           ("", ["--videos=1", "--video_size=99"], r"--video_size=99: must be even"))
+           ("", ["--videos=1", "--video_size=99"], r"--video_size=99: must be even"),
+           ("", ["--temporal_ensemble=0.01", "--n_action=2"],
+            r"--n_action=2 with --temporal_ensemble: .* pass one of the two"),
+           ("", ["--temporal_ensemble=nan"], r"coefficient must be a finite number, got nan"))
   for i, (pre, args, want) in enumerate(cases):
     out = tmp_path / str(i)
     r = subprocess.run([sys.executable, "-c", "import sys; " + pre + LAUNCH, "dpjax.eval",

@@ -331,6 +331,9 @@ def test_checkpoint_from_another_config_is_rejected(tmp_path, random_dataset):
   from dpjax import checkpoint, policy as policy_lib, state as state_lib
   from dpjax.data.normalize import Normalizer
   _, meta = checkpoint.read_meta(cfg.workdir)
+  # The checkpoint names the stack it was computed on (a seed reproduces a run only there).
+  assert meta["runinfo"]["packages"]["jax"] == jax.__version__
+  assert meta["runinfo"]["device"] == jax.devices()[0].device_kind and meta["runinfo"]["cpu"]
   other = cfg.replace(down_dims=(24,))
   pol = policy_lib.make_policy(other, Normalizer.from_dict(meta["normalizer"]), 3, 2)
   abstract = jax.eval_shape(lambda: state_lib.init_state(pol, other, jax.random.PRNGKey(0), 3))
