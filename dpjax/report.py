@@ -446,7 +446,9 @@ def report_sweep(sweep_dir: str, out: str) -> str:
   table = "\n".join(lines)
   T = sweep.get("num_train_timesteps")
   # a flow-matching checkpoint's sweep has no T: its time is continuous
-  process = f"num_train_timesteps {T}" if T is not None else "flow matching (Euler steps)"
+  odes = sorted({str(r["setting"]["sampler"]) for r in rows})
+  process = (f"num_train_timesteps {T}" if T is not None
+             else f"flow matching ({' and '.join(odes)} ODE steps)")
   md = [f"# Sweep of {sweep.get('checkpoint')}", "",
         f"env {sweep.get('env')}, {sweep.get('episodes')} episodes per point, seed "
         f"{sweep.get('seed')} (same reset states for every point), {process}.", "", table, "",

@@ -116,6 +116,33 @@ def test_reloaded_checkpoint_reproduces_the_training_evaluation(trained):
   assert res["final_policy_state"].images["image"].shape == (cfg.eval_episodes, 2, 48, 48, 3)
 
 
+def test_temporal_ensemble_drives_an_image_policy(trained):
+  """ACT's ensembling on an image checkpoint: the frame history is kept as with the receding
+  horizon, every step adds one plan to the running sums (after T >= K - 1 steps the slot for
+  step T + j holds K - 1 - j plans, weighing sum_i exp(-m i)), and each executed action is a
+  convex combination of clipped chunks, so inside the demos' action range."""
+  import jax
+  from dpjax import eval as eval_lib, policy as policy_lib, rollout as rollout_lib
+  cfg, _, _ = trained
+  policy, params, _ = policy_lib.load(cfg.workdir)
+  pol = policy_lib.with_temporal_ensemble(policy, 0.3)
+  env = eval_lib.make_env("pusht", pol)
+  res = jax.device_get(jax.jit(lambda p, r: rollout_lib.rollout(
+      env, pol, p, r, cfg.eval_episodes, cfg.eval_steps, record=True))(
+          params, jax.random.PRNGKey(1)))
+  k = policy.chunk.horizon - policy.chunk.n_obs + 1
+  assert cfg.eval_steps >= k - 1
+  ens = res["final_policy_state"].ensemble
+  np.testing.assert_array_equal(ens.count, np.arange(k - 1, -1, -1))
+  want = [np.sum(np.exp(-0.3 * np.arange(c))) for c in range(k - 1, -1, -1)]
+  np.testing.assert_allclose(ens.weight, want, rtol=1e-6)
+  assert res["final_policy_state"].images["image"].shape == (cfg.eval_episodes, 2, 48, 48, 3)
+  actions = np.asarray(res["trajectory"]["action"])
+  lo = np.asarray(policy.normalizer.unnormalize("action", -np.ones((1, 2), np.float32)))
+  hi = np.asarray(policy.normalizer.unnormalize("action", np.ones((1, 2), np.float32)))
+  assert np.all(np.isfinite(actions)) and np.all(actions >= lo - 1e-3) and np.all(actions <= hi + 1e-3)
+
+
 def test_sweep_of_an_image_checkpoint_reproduces_its_evaluation(trained, tmp_path):
   """dpjax.sweep builds the image env an image policy needs; its point at the checkpoint's own
   settings, seed and episodes is the trainer's final evaluation."""

@@ -33,20 +33,20 @@ def test_collect_train_eval_beats_untrained(tmp_path):
   assert set(store.meta["per_episode"]) >= {"success", "spin", "side"}  # strategy labels
   cfg = TrainConfig(workdir=str(tmp_path / "bc"), dataset=data, obs_keys=("keypoints",),
                     policy="bc", down_dims=(32, 64), kernel_size=5, n_groups=8,
-                    step_embed_dim=64, batch_size=64, num_steps=1200, lr=1e-3, warmup_steps=50,
-                    log_every=1200, ckpt_every=1200, val_every=0, val_ratio=0.0)
+                    step_embed_dim=64, batch_size=64, num_steps=3000, lr=1e-3, warmup_steps=50,
+                    log_every=3000, ckpt_every=3000, val_every=0, val_ratio=0.0)
   train.train(cfg, log=_quiet)
 
   # The eval CLI: one compiled batched program, per-episode JSON and an image strip.
   out = tmp_path / "eval"
   r = subprocess.run([sys.executable, "-m", "dpjax.eval", f"--checkpoint={cfg.workdir}",
-                      "--env=pusht", "--episodes=32", "--steps=300", f"--out={out}",
+                      "--env=pusht", "--episodes=64", "--steps=300", f"--out={out}",
                       "--strip_episodes=2", "--videos=2", "--video_size=128"], cwd=ROOT, capture_output=True, text=True,
                      env=dict(os.environ, PYTHONPATH=ROOT, JAX_PLATFORMS="cpu"), timeout=600)
   assert r.returncode == 0, r.stderr[-3000:]
   with open(out / "eval.json") as f:
     result = json.load(f)
-  assert len(result["episodes"]["score"]) == 32
+  assert len(result["episodes"]["score"]) == 64
   assert os.path.getsize(out / "rollouts.png") > 1000
   trained = result["summary"]["mean_max_coverage"]
 
@@ -55,11 +55,18 @@ def test_collect_train_eval_beats_untrained(tmp_path):
   # The CLI's default eval seed, and its program (it keeps the strip episodes' states), so the
   # test run's compilation cache serves this compile (the Evaluator places these uncommitted
   # parameters as the CLI's restored ones: eval.on_one_device).
-  ev = eval_lib.Evaluator("pusht", policy, 32, seed=100_000, keep_states=2)
+  ev = eval_lib.Evaluator("pusht", policy, 64, seed=100_000, keep_states=2)
   untrained_result, _ = ev.run_full(untrained_params)
   untrained = float(np.mean(untrained_result["max_coverage"]))
-  # Measured: ~0.24 trained vs ~0.10 untrained mean max coverage over the same 32 reset states.
-  assert np.isfinite(trained) and trained > untrained + 0.07, (trained, untrained)
+  # Paired over the same 64 reset states, the trained policy's gain in max coverage must be
+  # well clear of the episodes' spread (3 standard errors) and large enough to mean something.
+  # The same seed trains to other weights on another CPU model (dpjax/runinfo.py): at 1,200
+  # steps and 32 episodes this gained ~0.14 on Xeon hosts but 0.066 (se 0.021) on an AMD EPYC
+  # one. At 3,000 steps and 64 episodes the EPYC host measured 0.289 trained against 0.106
+  # untrained, a gain of 0.183 with se 0.036.
+  gain = np.asarray(result["episodes"]["max_coverage"]) - np.asarray(untrained_result["max_coverage"])
+  se = gain.std(ddof=1) / np.sqrt(len(gain))
+  assert np.isfinite(trained) and gain.mean() > max(3 * se, 0.05), (trained, untrained, se)
 
   # The videos of the first two episodes: one frame per control step and one after the last, at
   # the control rate, and they start from those episodes' reset states (the same for any

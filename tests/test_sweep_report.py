@@ -245,7 +245,7 @@ def test_flow_checkpoint_sweeps_euler_steps_past_the_diffusion_range(tmp_path):
   report.report(out, str(tmp_path / "rep"))  # its only spacing, 'uniform', is not a column
   with open(tmp_path / "rep" / "report.md") as f:
     md = f.read()
-  assert "flow matching (Euler steps)" in md and "spacing" not in md and "| euler | 3 | 4 |" in md
+  assert "flow matching (euler ODE steps)" in md and "spacing" not in md and "| euler | 3 | 4 |" in md
 
 
 def test_policy_timestep_spacing_reaches_the_sampler(ckpt):
