@@ -41,7 +41,7 @@ def define_flags():
   flags.DEFINE_integer("n_action", 0, "executed actions per replan (0 = checkpoint's)",
                        lower_bound=0)
   flags.DEFINE_float("temporal_ensemble", None, "ACT's temporal ensembling with this "
-                     "coefficient m (ACT and LeRobot: 0.01): plan a chunk every control step "
+                     "coefficient m (ACT uses 0.01): plan a chunk every control step "
                      "and execute the exp(-m i)-weighted mean of all plans of the step (i = 0 "
                      "the oldest); replaces --n_action's receding horizon (default: off)")
   flags.DEFINE_bool("no_ema", False, "use the raw parameters instead of the EMA ones")
