@@ -156,10 +156,11 @@ def bench_seeds(n_seeds, iters, batch, down_dims):
 
 
 def bench_loop(iters, batch, down_dims, dataset, out_dir):
-  """One profiled window of `iters` steps of the reference step, twice in one process: inside
-  dpjax.train's loop (a real run: its sharded step, logging and stop checks, a real dataset)
-  and dispatched back to back alone (the `train` row's program). Rows: the window's period and
-  how the device spent it (dpjax.profiling.summarize)."""
+  """One profiled window of `iters` steps of the reference step, three ways: inside
+  dpjax.train's loop (a real run, its own process: its sharded step, logging and stop checks, a
+  real dataset), dispatched back to back alone (the `train` row's program), and alone again
+  keeping every step's metrics. Rows: the window's period and how the device spent it
+  (dpjax.profiling.summarize)."""
   import os
   import shutil
   import subprocess
@@ -191,17 +192,27 @@ def bench_loop(iters, batch, down_dims, dataset, out_dir):
   compiled = jax.jit(step, donate_argnums=0).lower(
       jax.eval_shape(init, jax.random.PRNGKey(0)), data, windows).compile()
   state = jax.jit(init)(jax.random.PRNGKey(0))
-  bare_dir = os.path.join(out_dir, "bare_step")
-  shutil.rmtree(bare_dir, ignore_errors=True)
-  prof = profiling.StepProfiler(warm, iters, bare_dir, log=lambda *_: None)
-  for i in range(warm + iters):
-    prof.before(i, state)
-    with prof.annotate(i):
-      state, _ = compiled(state, data, windows)
-    prof.after(i + 1, state)
-  prof.close()
-  rows.append(dict(bench="train_loop", program="bare step, back to back",
-                   **_profile_row(profiling.load_events(bare_dir))))
+  # The third program is the bare step keeping every step's metrics on the device, as the loop
+  # does until its next log step: on the H100 the loop updated all of the step's CUDA-graph
+  # command buffers at every step and the bare step 4 of 50 (BENCHMARKS.md, twenty-eighth
+  # session); this row says whether the kept metrics are why.
+  for name, keep in (("bare_step", False), ("bare_step_kept_metrics", True)):
+    bare_dir = os.path.join(out_dir, name)
+    shutil.rmtree(bare_dir, ignore_errors=True)
+    prof = profiling.StepProfiler(warm, iters, bare_dir, log=lambda *_: None)
+    kept = []
+    for i in range(warm + iters):
+      prof.before(i, state)
+      with prof.annotate(i):
+        state, m = compiled(state, data, windows)
+      prof.after(i + 1, state)
+      if keep:
+        kept.append(m)
+    prof.close()
+    jax.block_until_ready(kept)
+    program = "bare step, metrics kept" if keep else "bare step, back to back"
+    rows.append(dict(bench="train_loop", program=program,
+                     **_profile_row(profiling.load_events(bare_dir))))
   for r in rows:
     r.update(batch=batch, device=jax.devices()[0].device_kind)
   return rows

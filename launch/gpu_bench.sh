@@ -16,7 +16,7 @@ run() { $py -m dpjax.bench "$@" 2>&1 | grep --line-buffered '^|' | tee -a "$out/
 if [ -d data/pusht_200 ]; then
   run --what=loop --iters=20 --loop_dataset=data/pusht_200 --profile_dir=/tmp/bench_profiles \
     --json="$out/loop.json"
-  for d in loop_run/profile bare_step; do
+  for d in loop_run/profile bare_step bare_step_kept_metrics; do
     f=$(find /tmp/bench_profiles/$d -name perfetto_trace.json.gz | head -1)
     [ -n "$f" ] && cp "$f" "$out/perfetto_${d%%/*}.json.gz"
   done

@@ -10,6 +10,8 @@
 #   MODE=g  the horizon grid alone (resumes from experiments/results/2026-12-14d_h100's 9 runs)
 #   MODE=f  the flow-matching vs diffusion grid (experiments/grids/pusht_flow_short.json, 9 runs;
 #           PAR at a time, GRID_T seconds)
+#   MODE=d  the diffusion-steps and noise-schedule grid (experiments/grids/pusht_diffusion_short.json,
+#           12 runs; PAR at a time, GRID_T seconds)
 #   MODE=s  within BUDGET seconds: the option check, the one-GPU rows of launch.scaling (state
 #           and image policies; measured 2026-12-15, BENCHMARKS.md), the MPC demos if missing
 #   MODE=s BUDGET=330 bash launch/owed_gpu.sh       (needs .whl from ../shared/device/wheels.sh
@@ -35,12 +37,12 @@ xla_check() {  # does this jaxlib take the XLA:CPU option of dpjax/xla_cpu.py?
   python -c "import jax, jax.numpy as jnp; from dpjax import xla_cpu; x = jax.device_put(jnp.ones(2), jax.devices('cpu')[0]); print(xla_cpu.OPTIONS, jax.jit(lambda x: x + 1, compiler_options=xla_cpu.OPTIONS)(x))" > $R/xla_cpu_check.txt 2>&1
   echo "rc=$?" >> $R/xla_cpu_check.txt
 }
-G=pusht_horizons_short; [ $mode = f ] && G=pusht_flow_short
+G=pusht_horizons_short; [ $mode = f ] && G=pusht_flow_short; [ $mode = d ] && G=pusht_diffusion_short
 savegrid() {
   mkdir -p $R/grid
   python -m launch.grid status grids/$G > $R/grid/status.txt 2>&1
   python -m dpjax.report grids/$G > $R/grid/report.log 2>&1
-  tar -C grids --exclude=checkpoints --exclude=best -cf - $G | tar -C $R/grid -xf -
+  tar -C grids --exclude=checkpoints --exclude=best --exclude=jax_cache -cf - $G | tar -C $R/grid -xf -
 }
 grid() {
   [ -d grids/$G ] || [ $G != pusht_horizons_short ] || { mkdir -p grids; cp -r experiments/results/2026-12-14d_h100/grid_pusht_horizons_short grids/$G; }
@@ -58,7 +60,7 @@ if [ $mode = a ]; then
   [ -f runs/hand_reorient/demos/meta.json ] || { ( until [ -f runs/hand_reorient/demos/meta.json ]; do sleep 5; done; sleep 3; cp -r runs/hand_reorient/demos $R/reorient_demos ) & wpid=$!; }
   REORIENT_COLLECT_FLAGS=--steps=40 PHYSICS=skip TASKS=hand_reorient MPC_EPISODES=0 STEPS=${RSTEPS:-5000} BC_STEPS=${RBC_STEPS:-4000} TIME_LIMIT=${RTL:-170} OUT=$R/robots timeout $((T+10)) bash launch/robots_gpu.sh > $R/robots.log 2>&1
   sleep 5; [ -n "$wpid" ] && kill $wpid 2>/dev/null; [ -n "$gpid" ] && wait $gpid
-elif [ $mode = g ] || [ $mode = f ]; then
+elif [ $mode = g ] || [ $mode = f ] || [ $mode = d ]; then
   grid $T
 else
   # MODE=s: within BUDGET seconds of the start: the jaxlib check, the one-GPU scaling rows, then
