@@ -732,7 +732,7 @@ def test_slurm_status_and_cancel(tmp_path):
 
 @pytest.mark.parametrize("name,n_runs", [("pusht_horizons", 27), ("pusht_horizons_short", 27),
                                          ("pusht_diffusion_short", 12), ("pusht_flow_short", 9),
-                                         ("pusht_cpu_2x2", 4)])
+                                         ("pusht_diffusion_cpu", 12), ("pusht_cpu_2x2", 4)])
 def test_shipped_grids_expand_and_pass_the_trainer_checks(tmp_path, name, n_runs):
   with grid._chdir(ROOT):  # spec paths are relative to the repository root
     spec = grid.load_spec(f"experiments/grids/{name}.json")
@@ -744,7 +744,7 @@ def test_shipped_grids_expand_and_pass_the_trainer_checks(tmp_path, name, n_runs
     assert {(r.overrides["n_obs"], r.overrides["n_action"]) for r in runs} == {
         (o, a) for o in (1, 2, 4) for a in (4, 8, 16)}
     assert {r.overrides["seed"] for r in runs} == {0, 1, 2}
-  if name == "pusht_diffusion_short":
+  if name in ("pusht_diffusion_short", "pusht_diffusion_cpu"):
     assert {(r.overrides["num_train_timesteps"], r.overrides["beta_schedule"]) for r in runs} == {
         (10, "squaredcos_cap_v2"), (50, "squaredcos_cap_v2"), (100, "squaredcos_cap_v2"),
         (100, "linear")}
