@@ -196,7 +196,8 @@ def bench_loop(iters, batch, down_dims, dataset, out_dir):
   # does until its next log step: on the H100 the loop updated all of the step's CUDA-graph
   # command buffers at every step and the bare step 4 of 50 (BENCHMARKS.md, twenty-eighth
   # session); this row says whether the kept metrics are why.
-  for name, keep in (("bare_step", False), ("bare_step_kept_metrics", True)):
+  for name, program, keep in (("bare_step", "bare step, back to back", False),
+                              ("bare_step_kept_metrics", "bare step, metrics kept", True)):
     bare_dir = os.path.join(out_dir, name)
     shutil.rmtree(bare_dir, ignore_errors=True)
     prof = profiling.StepProfiler(warm, iters, bare_dir, log=lambda *_: None)
@@ -210,7 +211,6 @@ def bench_loop(iters, batch, down_dims, dataset, out_dir):
         kept.append(m)
     prof.close()
     jax.block_until_ready(kept)
-    program = "bare step, metrics kept" if keep else "bare step, back to back"
     rows.append(dict(bench="train_loop", program=program,
                      **_profile_row(profiling.load_events(bare_dir))))
   for r in rows:

@@ -138,8 +138,7 @@ def test_temporal_ensemble_drives_an_image_policy(trained):
   np.testing.assert_allclose(ens.weight, want, rtol=1e-6)
   assert res["final_policy_state"].images["image"].shape == (cfg.eval_episodes, 2, 48, 48, 3)
   actions = np.asarray(res["trajectory"]["action"])
-  lo = np.asarray(policy.normalizer.unnormalize("action", -np.ones((1, 2), np.float32)))
-  hi = np.asarray(policy.normalizer.unnormalize("action", np.ones((1, 2), np.float32)))
+  lo, hi = np.asarray(policy.normalizer.unnormalize("action", np.array([[-1, -1], [1, 1]], np.float32)))
   assert np.all(np.isfinite(actions)) and np.all(actions >= lo - 1e-3) and np.all(actions <= hi + 1e-3)
 
 
